@@ -1,0 +1,34 @@
+"""Pure-JAX MountainCar and Acrobot with perturbable physics (SPEC section 1).
+
+Use `make(name, preset)` for ``(env, params)``; `env.reset`/`env.step` are pure
+functions of ``(key, [state, action,] params)`` that compose with `jit` and `vmap`.
+"""
+
+from rlmeta.envs.acrobot import AcrobotParams, AcrobotState
+from rlmeta.envs.core import Environment, reward_for, step_autoreset
+from rlmeta.envs.mountaincar import MountainCarParams, MountainCarState
+from rlmeta.envs.perturb import perturb
+from rlmeta.envs.registry import env_names, make, preset_names
+
+__all__ = [
+    "AcrobotParams",
+    "AcrobotState",
+    "Environment",
+    "MountainCarParams",
+    "MountainCarState",
+    "env_names",
+    "make",
+    "perturb",
+    "preset_names",
+    "reward_for",
+    "step_autoreset",
+]
+
+
+def __getattr__(name):
+    # The gymnax adapter imports gymnax; load it only when asked for.
+    if name == "GymnaxEnv":
+        from rlmeta.envs.gymnax_adapter import GymnaxEnv
+
+        return GymnaxEnv
+    raise AttributeError(name)

@@ -1,0 +1,94 @@
+"""The environment interface shared by every rlmeta env.
+
+An environment is a bundle of pure functions with gymnax-style signatures:
+
+    reset(key, params)                -> (obs, state)
+    step(key, state, action, params)  -> (obs, state, reward, terminated, truncated, info)
+
+`params` and `state` are `flax.struct.dataclass` pytrees, so a batch of perturbed params
+is just a params object with a leading batch axis on its leaves, and one compiled
+function serves the whole batch under `jax.vmap`.
+
+`terminated` (a true terminal state: the DQN target bootstraps no further) and
+`truncated` (the episode step limit: not a terminal state) are reported separately, as in
+Gymnasium. Both can be true on the same step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+ResetFn = Callable[[jax.Array, Any], tuple[jax.Array, Any]]
+StepFn = Callable[[jax.Array, Any, jax.Array, Any], tuple]
+
+
+@dataclasses.dataclass(frozen=True)
+class Environment:
+    """A pure-function environment (hashable, so it can be a static argument).
+
+    Attributes:
+      name: registry name, e.g. ``"mountaincar"``.
+      num_actions: size of the discrete action space.
+      observation_size: length of the (flat, float) observation vector.
+      reset: ``reset(key, params) -> (obs, state)``.
+      step: ``step(key, state, action, params) -> (obs, state, reward, terminated,
+        truncated, info)``; does not reset. ``state.time`` counts steps in the episode.
+      observe: ``observe(state, params) -> obs``.
+      is_terminal: ``is_terminal(state, params) -> bool``: the goal test of a state.
+    """
+
+    name: str
+    num_actions: int
+    observation_size: int
+    reset: ResetFn
+    step: StepFn
+    observe: Callable[[Any, Any], jax.Array]
+    is_terminal: Callable[[Any, Any], jax.Array]
+
+    def step_autoreset(self, key, state, action, params):
+        """`step`, then reset where the episode ended; see `step_autoreset`."""
+        return step_autoreset(self, key, state, action, params)
+
+
+def reward_for(terminated, truncated, params) -> jax.Array:
+    """The per-step reward under a params' reward convention.
+
+    Every env here pays ``params.step_reward`` per step, ``params.goal_reward`` on the
+    step that reaches the goal, and ``params.timeout_reward`` on the step that hits the
+    time limit (goal takes precedence when both happen). This expresses both Gymnasium's
+    convention and ReinforcementLearning.jl's (0 on the step that ends the episode) as
+    float leaves, so it can be perturbed and vmapped like any physical constant.
+    """
+    reward = jnp.where(
+        terminated,
+        params.goal_reward,
+        jnp.where(truncated, params.timeout_reward, params.step_reward),
+    )
+    return reward.astype(jnp.float32)
+
+
+def step_autoreset(env: Environment, key, state, action, params):
+    """Step, and where the episode ended (terminated or truncated) start a new one.
+
+    Returns ``(obs, state, reward, terminated, truncated, info)`` where ``obs``/``state``
+    are the reset ones for an ending episode and ``info["final_observation"]`` is always
+    the true observation reached by this step (what a replay buffer must store as the
+    next observation). ``info["initial_observation"]`` is the reset observation that was
+    sampled (equal to ``obs`` where the episode ended; meaningless otherwise).
+    """
+    key_step, key_reset = jax.random.split(key)
+    obs_step, state_step, reward, terminated, truncated, info = env.step(
+        key_step, state, action, params
+    )
+    obs_reset, state_reset = env.reset(key_reset, params)
+    done = jnp.logical_or(terminated, truncated)
+    state_next = jax.tree.map(
+        lambda r, s: jnp.where(done, r, s), state_reset, state_step
+    )
+    obs_next = jnp.where(done, obs_reset, obs_step)
+    info = dict(info, final_observation=obs_step, initial_observation=obs_reset)
+    return obs_next, state_next, reward, terminated, truncated, info
