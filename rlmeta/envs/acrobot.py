@@ -57,7 +57,9 @@ class AcrobotState:
 def observe(state: AcrobotState, params: AcrobotParams | None = None) -> jax.Array:
     """Observation ``[cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2]`` (shape ``[6]``)."""
     del params
-    return jnp.stack(
+    # jnp.array, not jnp.stack: under vmap stack builds [6, B] then transposes, which
+    # measured 1.3-1.46x slower at batch 1024 (benchmarks/env_step_variants.py).
+    return jnp.array(
         [
             jnp.cos(state.theta1),
             jnp.sin(state.theta1),

@@ -1,0 +1,132 @@
+"""Double DQN as pure functions: a factory over a static config (purejaxrl/brax style).
+
+The same kernel serves the Dyna agent (real and synthetic updates) and the metareasoner.
+Every function works on one agent; the caller `vmap`s over runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from rlmeta.buffer import Transition
+from rlmeta.networks import MLP
+
+
+@dataclasses.dataclass(frozen=True)
+class DQNConfig:
+    """Static DQN hyperparameters (defaults: the paper's appendix 10.2).
+
+    Attributes:
+      hidden_sizes: Q-network hidden layers (ReLU).
+      learning_rate: Adam step size.
+      batch_size: minibatch size of one update.
+      discount: gamma.
+      target_update_period: copy online -> target every this many (applied) updates.
+      loss: ``"huber"`` (delta 1; ReinforcementLearning.jl's DQN default, which the
+        paper used) or ``"mse"``.
+    """
+
+    hidden_sizes: tuple[int, ...] = (64, 32)
+    learning_rate: float = 1e-4
+    batch_size: int = 32
+    discount: float = 0.99
+    target_update_period: int = 2000
+    loss: str = "huber"
+
+    def __post_init__(self):
+        if self.loss not in ("huber", "mse"):
+            raise ValueError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
+        if self.batch_size <= 0 or self.target_update_period <= 0:
+            raise ValueError("batch_size and target_update_period must be positive")
+
+
+@struct.dataclass
+class DQNState:
+    params: chex.ArrayTree
+    target_params: chex.ArrayTree
+    opt_state: chex.ArrayTree
+    num_updates: jax.Array  # int32 applied gradient updates so far
+
+
+class DQN(NamedTuple):
+    """The pure functions of one DQN agent (see `make_dqn`)."""
+
+    init: Callable  # (key) -> DQNState
+    q_values: Callable  # (params, obs [..., obs_size]) -> [..., num_actions]
+    act: Callable  # (params, key, obs [obs_size], epsilon) -> int32 action
+    update: Callable  # (state, batch Transition [B, ...], active bool) -> (state, loss)
+    loss: Callable  # (params, target_params, batch) -> scalar
+
+
+def linear_schedule(step, start: float, end: float, begin: float, duration: float):
+    """``start`` until ``begin``, then linear to ``end`` over ``duration``, then ``end``."""
+    frac = jnp.clip((jnp.asarray(step, jnp.float32) - begin) / duration, 0.0, 1.0)
+    return start + frac * (end - start)
+
+
+def epsilon_greedy(key: jax.Array, q_values: jax.Array, epsilon) -> jax.Array:
+    """Uniform random action with probability ``epsilon``, else argmax (first on ties)."""
+    key_explore, key_action = jax.random.split(key)
+    random_action = jax.random.randint(key_action, (), 0, q_values.shape[-1])
+    explore = jax.random.uniform(key_explore) < epsilon
+    return jnp.where(explore, random_action, jnp.argmax(q_values, axis=-1)).astype(jnp.int32)
+
+
+def make_dqn(config: DQNConfig, obs_size: int, num_actions: int) -> DQN:
+    """Build the pure functions of a double-DQN agent for ``obs_size`` -> ``num_actions``."""
+    network = MLP(config.hidden_sizes, num_actions)
+    optimizer = optax.adam(config.learning_rate)
+
+    def init(key: jax.Array) -> DQNState:
+        params = network.init(key, jnp.zeros((obs_size,), jnp.float32))
+        return DQNState(
+            params=params,
+            target_params=params,
+            opt_state=optimizer.init(params),
+            num_updates=jnp.zeros((), jnp.int32),
+        )
+
+    def q_values(params, obs):
+        return network.apply(params, obs)
+
+    def act(params, key, obs, epsilon):
+        return epsilon_greedy(key, q_values(params, obs), epsilon)
+
+    def loss(params, target_params, batch: Transition):
+        chex.assert_rank(batch.obs, 2)
+        q_all = q_values(params, batch.obs)  # [B, A]
+        q = jnp.take_along_axis(q_all, batch.action[:, None], axis=1)[:, 0]
+        # Double Q: the online net picks a', the target net values it.
+        next_action = jnp.argmax(q_values(params, batch.next_obs), axis=1)
+        next_q = jnp.take_along_axis(
+            q_values(target_params, batch.next_obs), next_action[:, None], axis=1
+        )[:, 0]
+        target = batch.reward + config.discount * (1.0 - batch.terminated) * next_q
+        error = q - jax.lax.stop_gradient(target)
+        if config.loss == "huber":
+            return jnp.mean(optax.huber_loss(error, delta=1.0))
+        return jnp.mean(0.5 * error**2)
+
+    def update(state: DQNState, batch: Transition, active=True):
+        """One gradient step; a no-op (state unchanged) where ``active`` is false."""
+        value, grads = jax.value_and_grad(loss)(state.params, state.target_params, batch)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        num_updates = state.num_updates + 1
+        copy = num_updates % config.target_update_period == 0
+        target_params = jax.tree.map(
+            lambda p, t: jnp.where(copy, p, t), params, state.target_params
+        )
+        new = DQNState(params, target_params, opt_state, num_updates)
+        active = jnp.asarray(active)
+        new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, state)
+        return new, jnp.where(active, value, 0.0)
+
+    return DQN(init=init, q_values=q_values, act=act, update=update, loss=loss)

@@ -1,0 +1,176 @@
+"""Buffer, DQN, model and schedules against cases with known answers."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlmeta import buffer as replay
+from rlmeta import schedules
+from rlmeta.buffer import Transition
+from rlmeta.dqn import DQNConfig, linear_schedule, make_dqn
+from rlmeta.model import ModelConfig, make_model
+
+
+def _transition(i, obs_size=2):
+    return Transition(
+        obs=jnp.full((obs_size,), float(i)), action=jnp.int32(i % 3), reward=jnp.float32(-i),
+        next_obs=jnp.full((obs_size,), i + 0.5), terminated=jnp.float32(i % 2),
+    )
+
+
+class TestBuffer(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_add_sample_roundtrip_and_filled_part_only(self):
+        add = self.variant(replay.add)
+        buf = replay.init(10, 2)
+        for i in range(4):
+            buf = add(buf, _transition(i))
+        assert int(buf.size) == 4
+        batch = replay.sample(buf, jax.random.PRNGKey(0), 256, 2)
+        chex.assert_shape(batch.obs, (256, 2))
+        seen = set(np.asarray(batch.obs[:, 0]).tolist())
+        assert seen == {0.0, 1.0, 2.0, 3.0}  # only filled rows, all of them
+        # Every field of a row comes back as written.
+        for row in range(256):
+            i = int(batch.obs[row, 0])
+            want = _transition(i)
+            assert int(batch.action[row]) == int(want.action)
+            assert float(batch.reward[row]) == float(want.reward)
+            assert float(batch.next_obs[row, 1]) == float(want.next_obs[1])
+            assert float(batch.terminated[row]) == float(want.terminated)
+
+    def test_ring_wraps_and_clear(self):
+        buf = replay.init(3, 1)
+        for i in range(5):
+            buf = replay.add(buf, _transition(i, 1))
+        assert int(buf.size) == 3 and int(buf.position) == 2
+        assert sorted(np.asarray(buf.data[:, 0]).tolist()) == [2.0, 3.0, 4.0]
+        buf = replay.clear(buf)
+        assert int(buf.size) == 0
+        with pytest.raises(ValueError):
+            replay.init(0, 2)
+
+
+def _tiny_mdp_batch():
+    """Two states (one-hot), two actions, gamma 0.9.
+
+    s0 -a0-> s1 (r 0);  s0 -a1-> end (r 1);  s1 -a0-> end (r 2);  s1 -a1-> s0 (r 0).
+    Q*: (s0,a0) = 0.9 * 2 = 1.8, (s0,a1) = 1, (s1,a0) = 2, (s1,a1) = 0.9 * 1.8 = 1.62.
+    """
+    s0, s1 = jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])
+    obs = jnp.stack([s0, s0, s1, s1])
+    return Transition(
+        obs=obs,
+        action=jnp.array([0, 1, 0, 1], jnp.int32),
+        reward=jnp.array([0.0, 1.0, 2.0, 0.0]),
+        next_obs=jnp.stack([s1, s0, s0, s0]),
+        terminated=jnp.array([0.0, 1.0, 1.0, 0.0]),
+    )
+
+
+@pytest.mark.parametrize("loss", ["mse", "huber"])
+def test_double_dqn_converges_to_closed_form(loss):
+    config = DQNConfig(hidden_sizes=(16,), learning_rate=3e-3, batch_size=4, discount=0.9,
+                       target_update_period=50, loss=loss)
+    dqn = make_dqn(config, obs_size=2, num_actions=2)
+    state = dqn.init(jax.random.PRNGKey(0))
+    batch = _tiny_mdp_batch()
+    step = jax.jit(lambda s, _: (dqn.update(s, batch)[0], None))
+    state, _ = jax.lax.scan(step, state, None, length=6000)
+    q = dqn.q_values(state.params, jnp.eye(2))
+    np.testing.assert_allclose(q, [[1.8, 1.0], [2.0, 1.62]], atol=0.03)
+    assert int(state.num_updates) == 6000
+    # The target net was copied at the last multiple of 50.
+    chex.assert_trees_all_equal(state.params, state.target_params)
+
+
+def test_dqn_inactive_update_is_a_noop_and_target_period():
+    dqn = make_dqn(DQNConfig(target_update_period=3), 2, 2)
+    state = dqn.init(jax.random.PRNGKey(0))
+    batch = _tiny_mdp_batch()
+    same, loss = dqn.update(state, batch, False)
+    chex.assert_trees_all_equal(same, state)
+    assert float(loss) == 0.0
+    s1, _ = dqn.update(state, batch)
+    s2, _ = dqn.update(s1, batch)
+    chex.assert_trees_all_equal(s2.target_params, state.params)  # not copied yet
+    s3, _ = dqn.update(s2, batch)
+    chex.assert_trees_all_equal(s3.target_params, s3.params)  # copied at update 3
+
+
+def test_linear_schedule():
+    f = lambda t: float(linear_schedule(t, 1.0, 0.1, 10_000, 10_000))
+    assert f(0) == 1.0 and f(9_999) == 1.0 and f(20_000) == pytest.approx(0.1)
+    assert f(15_000) == pytest.approx(0.55) and f(100_000) == pytest.approx(0.1)
+
+
+def _linear_system_buffer(key, n, noise):
+    """s' = A s + B a, reward = c . s, terminal = s0 > 1.5, plus target noise."""
+    a_mat = jnp.array([[0.9, 0.1], [-0.2, 0.95]])
+    b_vec = jnp.array([0.05, -0.1])
+    k1, k2, k3 = jax.random.split(key, 3)
+    obs = jax.random.uniform(k1, (n, 2), minval=-2, maxval=2)
+    action = jax.random.randint(k2, (n,), 0, 3)
+    next_obs = obs @ a_mat.T + (action - 1.0)[:, None] * b_vec
+    next_obs = next_obs + noise * jax.random.normal(k3, next_obs.shape)
+    reward = obs @ jnp.array([1.0, -0.5])
+    terminated = (obs[:, 0] > 1.5).astype(jnp.float32)
+    buf = replay.init(n, 2)
+    rows = jax.vmap(replay.pack)(Transition(obs, action, reward, next_obs, terminated))
+    return buf.replace(data=rows, size=jnp.int32(n)), (a_mat, b_vec)
+
+
+def test_model_learns_linear_dynamics_and_early_stops():
+    config = ModelConfig(max_epochs=100)
+    model = make_model(config, obs_size=2, num_actions=3)
+    buf, (a_mat, b_vec) = _linear_system_buffer(jax.random.PRNGKey(0), 4000, noise=0.02)
+    state = model.init(jax.random.PRNGKey(1))
+    state, info = jax.jit(model.train)(state, buf, jax.random.PRNGKey(2))
+    assert 1 <= int(info.epochs) < config.max_epochs  # stopped on a rise, not the cap
+    assert float(info.validation_loss) < float(info.initial_validation_loss)
+    obs = jax.random.uniform(jax.random.PRNGKey(3), (500, 2), minval=-1.5, maxval=1.5)
+    action = jnp.arange(500) % 3
+    next_obs, reward, logit = model.predict(state, obs, action)
+    true_next = obs @ a_mat.T + (action - 1.0)[:, None] * b_vec
+    assert float(jnp.sqrt(jnp.mean((next_obs - true_next) ** 2))) < 0.05
+    assert float(jnp.sqrt(jnp.mean((reward - obs @ jnp.array([1.0, -0.5])) ** 2))) < 0.1
+    accuracy = jnp.mean((logit > 0) == (obs[:, 0] > 1.5))
+    assert float(accuracy) > 0.95
+
+
+def test_model_early_stopping_is_per_run_under_vmap():
+    """Runs of one vmapped training stop at their own epochs and equal solo training."""
+    config = ModelConfig(max_epochs=100)
+    model = make_model(config, 2, 3)
+    bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 1000, noise=0.1 * (i + 1))[0]
+            for i in range(3)]
+    buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    states = jax.vmap(model.init)(keys)
+    train = jax.jit(model.train)
+    batched, info = jax.jit(jax.vmap(model.train))(states, buf, keys)
+    epochs = np.asarray(info.epochs)
+    assert len(set(epochs.tolist())) > 1, epochs  # they really stop at different epochs
+    for i in range(3):
+        alone, alone_info = train(jax.tree.map(lambda x: x[i], states), bufs[i], keys[i])
+        assert int(alone_info.epochs) == epochs[i]
+        chex.assert_trees_all_close(
+            jax.tree.map(lambda x: x[i], batched.params), alone.params, atol=1e-6
+        )
+
+
+def test_schedules_hand_checked():
+    assert schedules.rollout_lengths("K=16", 3).tolist() == [16, 16, 16]
+    assert schedules.rollout_lengths("DEC", 5).tolist() == [32, 24, 16, 8, 0]
+    assert schedules.rollout_lengths("INC", 5).tolist() == [0, 8, 16, 24, 32]
+    assert schedules.rollout_lengths("INC-DEC", 5).tolist() == [0, 16, 32, 16, 0]
+    # 15 decisions (MountainCar): 32 * 13/14 = 29.71 rounds to 30.
+    assert schedules.rollout_lengths("DEC", 15).tolist()[:3] == [32, 30, 27]
+    with pytest.raises(ValueError, match="unknown schedule"):
+        schedules.get("FAST")
+    with pytest.raises(ValueError):
+        schedules.constant(33)

@@ -1,0 +1,183 @@
+"""The Dyna-DQN inner run: rollouts by hand, vmap-invariance, seeds, mixed K, end to end."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlmeta import buffer as replay
+from rlmeta.dqn import DQNConfig
+from rlmeta.dyna import DynaConfig, make_dyna
+from rlmeta.envs import make
+from rlmeta.model import ModelConfig
+
+
+def tiny_config(**overrides) -> DynaConfig:
+    """A run of 3 phases of 200 steps: seconds, not hours."""
+    base = dict(
+        total_steps=600, phase_steps=200, epsilon_decay_begin=200, epsilon_decay_steps=200,
+        max_episodes_per_phase=8, curve_eval_episodes=2, final_eval_episodes=4,
+        model=ModelConfig(max_epochs=3),
+    )
+    return DynaConfig(**{**base, **overrides})
+
+
+@pytest.fixture(scope="module")
+def mountaincar():
+    return make("mountaincar", "paper-train")
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="must divide"):
+        DynaConfig(total_steps=1000, phase_steps=300)
+    with pytest.raises(ValueError, match="positive"):
+        DynaConfig(total_steps=0)
+    with pytest.raises(ValueError, match=r"\[0, 64\]"):
+        DynaConfig(max_rollout_length=65)
+    assert DynaConfig.paper("acrobot").num_phases == 12
+    assert DynaConfig.paper("mountaincar").num_phases == 15
+
+
+def test_rollout_k5_matches_stepping_the_model_by_hand(mountaincar):
+    """With one state in D, a frozen Q-net (lr 0) and greedy rollouts, D' holds exactly
+    the model's own trajectories from that state, restarted every 5 steps or at a
+    predicted terminal."""
+    env, params = mountaincar
+    config = tiny_config(rollout_epsilon=0.0, dqn=DQNConfig(learning_rate=0.0))
+    dyna = make_dyna(env, config)
+    state = dyna.init(jax.random.PRNGKey(0), params)
+    start = jnp.array([-0.5, 0.01])
+    row = replay.pack(replay.Transition(start, jnp.int32(0), -1.0, start, 0.0))
+    state = state.replace(
+        real=state.real.replace(data=state.real.data.at[0].set(row), size=jnp.int32(1)),
+        phase=jnp.int32(1),  # pretend a phase has completed (a model exists)
+    )
+    state, n = jax.jit(dyna.plan)(state, 5)
+    assert int(n) == config.phase_steps
+    got = replay.unpack(state.synthetic.data, env.observation_size)
+    obs = start
+    steps = 0
+    for t in range(config.phase_steps):
+        action = jnp.argmax(
+            dyna_q(dyna, state, obs)
+        )
+        next_obs, reward, logit = predict(dyna, state, obs, action)
+        np.testing.assert_array_equal(got.obs[t], obs)
+        assert int(got.action[t]) == int(action)
+        np.testing.assert_allclose(got.next_obs[t], next_obs, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(got.reward[t], reward, rtol=1e-6, atol=1e-6)
+        assert bool(got.terminated[t]) == bool(logit > 0)
+        steps += 1
+        obs = next_obs
+        if steps == 5 or logit > 0:
+            obs, steps = start, 0
+
+
+def dyna_q(dyna, state, obs):
+    from rlmeta.dqn import make_dqn
+
+    dqn = make_dqn(dyna.config.dqn, dyna.env.observation_size, dyna.env.num_actions)
+    return dqn.q_values(state.agent.params, obs)
+
+
+def predict(dyna, state, obs, action):
+    from rlmeta.model import make_model
+
+    model = make_model(dyna.config.model, dyna.env.observation_size, dyna.env.num_actions)
+    return model.predict(state.model, obs, action)
+
+
+@pytest.fixture(scope="module")
+def batched_runs(mountaincar):
+    """Three seeds x mixed K in one vmapped, jitted computation (compiled once)."""
+    env, params = mountaincar
+    dyna = make_dyna(env, tiny_config())
+    traces = []
+
+    def run(key, k):
+        traces.append(1)
+        return dyna.run(key, params, jnp.full((dyna.config.num_phases,), k))
+
+    keys = jax.random.split(jax.random.PRNGKey(42), 4)
+    ks = jnp.array([0, 1, 16, 32])
+    out = jax.jit(jax.vmap(run))(keys, ks)
+    return dyna, run, keys, ks, out, traces
+
+
+def test_mixed_k_batch_compiles_once_and_counts_updates(batched_runs):
+    dyna, _, _, ks, (state, stats, score), traces = batched_runs
+    assert len(traces) == 1
+    p = dyna.config.phase_steps
+    synthetic = np.asarray(stats.synthetic_updates)  # [run, phase]
+    # Phase 1 has no model to plan with; afterwards K > 0 runs do P updates per plan.
+    expected = np.array([[0, 0, 0], [0, p, p], [0, p, p], [0, p, p]])
+    np.testing.assert_array_equal(synthetic, expected)
+    np.testing.assert_array_equal(np.asarray(stats.real_updates), p)
+    np.testing.assert_array_equal(np.asarray(stats.rollout_length)[:, 1], [0, 1, 16, 32])
+    # Total DQN updates = real + synthetic (+ the final plan's P for K > 0).
+    total = 3 * p + synthetic.sum(1) + np.where(np.asarray(ks) > 0, p, 0)
+    np.testing.assert_array_equal(np.asarray(state.agent.num_updates), total)
+    assert np.all(np.isfinite(np.asarray(score)))
+
+
+def test_vmap_invariance_and_determinism(batched_runs):
+    """Run i of the batch equals the same seed run alone; the same seed twice is equal."""
+    _, run, keys, ks, (state, stats, score), _ = batched_runs
+    solo = jax.jit(run)
+    for i in [0, 2]:
+        s_alone, st_alone, sc_alone = solo(keys[i], ks[i])
+        batched_i = jax.tree.map(lambda x: x[i], state.agent.params)
+        chex.assert_trees_all_close(batched_i, s_alone.agent.params, atol=1e-6, rtol=1e-6)
+        np.testing.assert_allclose(score[i], sc_alone, atol=1e-4)
+        np.testing.assert_array_equal(stats.num_episodes[i], st_alone.num_episodes)
+    again = solo(keys[2], ks[2])
+    chex.assert_trees_all_equal(again[0].agent.params, solo(keys[2], ks[2])[0].agent.params)
+
+
+def test_different_seeds_are_different_runs(mountaincar):
+    """Unlike purejaxrl's DQN (which overwrites the seed), our seeds are independent."""
+    env, params = mountaincar
+    dyna = make_dyna(env, tiny_config())
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    state, stats, score = jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))(
+        keys, params, jnp.zeros((3,), jnp.int32)
+    )
+    w = np.asarray(state.agent.params["params"]["Dense_0"]["kernel"])
+    assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])
+    starts = np.asarray(state.real.data[:, 0, 0])  # first real observation of each run
+    assert len(set(starts.tolist())) == 3
+    losses = np.asarray(stats.model_validation_loss)
+    assert len(set(losses[:, -1].tolist())) == 3
+
+
+@pytest.mark.parametrize("name", ["mountaincar", "acrobot"])
+def test_small_end_to_end(name):
+    env, params = make(name, "paper-test")
+    dyna = make_dyna(env, tiny_config())
+    state, stats, score = jax.jit(dyna.run)(jax.random.PRNGKey(0), params, jnp.array([0, 8, 4]))
+    assert int(state.step) == 600 and int(state.phase) == 3
+    assert int(state.real.size) == 600
+    limit = params.max_steps_in_episode
+    assert -limit <= float(score) <= 0
+    assert np.all(np.asarray(stats.num_episodes) >= 1)
+    assert np.all(np.isfinite(np.asarray(stats.return_error)))
+    assert np.all(np.asarray(stats.model_epochs) <= 3)
+    # The real buffer holds the true next observation, never a reset one: MountainCar's
+    # velocity changes by at most 0.07 + |force| + gravity per step.
+    rows = replay.unpack(state.real.data, env.observation_size)
+    if name == "mountaincar":
+        dv = np.abs(np.asarray(rows.next_obs[:, 1] - rows.obs[:, 1]))
+        assert dv.max() < 0.01
+
+
+def test_evaluate_is_greedy_and_deterministic(mountaincar):
+    env, params = mountaincar
+    dyna = make_dyna(env, tiny_config())
+    state = dyna.init(jax.random.PRNGKey(0), params)
+    a = dyna.evaluate(state, jax.random.PRNGKey(1), 5)
+    b = dyna.evaluate(state, jax.random.PRNGKey(1), 5)
+    assert float(a) == float(b)
+    assert -199.0 <= float(a) <= 0.0
