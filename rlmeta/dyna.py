@@ -226,7 +226,10 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
         model yet because no phase has completed).
         """
         k = jnp.clip(jnp.asarray(rollout_length, jnp.int32), 0, max_k)
-        active = jnp.logical_and(k > 0, state.phase > 0)
+        # Branch on K alone: when the caller passes K unbatched, the cond survives vmap and
+        # a K = 0 batch skips all synthetic work. `phase` is per-run (batched), so "no
+        # model yet" only masks the updates inside the branch.
+        has_model = state.phase > 0
         key, plan_key = jax.random.split(state.key)
         real, model_state = state.real, state.model  # read-only here
 
@@ -246,7 +249,7 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
                     synthetic, Transition(obs, action, reward, next_obs, terminal)
                 )
                 batch = replay.sample(synthetic, k_sample, config.dqn.batch_size, obs_size)
-                agent, _ = dqn.update(agent, batch)
+                agent, _ = dqn.update(agent, batch, has_model)
                 steps_in_rollout = steps_in_rollout + 1
                 restart = jnp.logical_or(steps_in_rollout >= k, terminal)
                 steps_in_rollout = jnp.where(restart, 0, steps_in_rollout)
@@ -260,9 +263,10 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
             return agent, synthetic
 
         agent, synthetic = jax.lax.cond(
-            active, rollouts, lambda operand: operand, (state.agent, state.synthetic)
+            k > 0, rollouts, lambda operand: operand, (state.agent, state.synthetic)
         )
         state = state.replace(agent=agent, synthetic=synthetic, key=key)
+        active = jnp.logical_and(k > 0, has_model)
         return state, jnp.where(active, P, 0).astype(jnp.int32)
 
     # ---- acting: P real steps, one update from D after each ------------------------

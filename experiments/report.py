@@ -1,0 +1,148 @@
+"""The study's report: Table 1 layout (ours beside the paper's), CSV/JSON, figures."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+
+import numpy as np
+
+from experiments.checkpoint import atomic_write_bytes, atomic_write_text
+
+# The paper's Table 1: mean (SE) over 100 runs on the test envs (also SPEC section 4).
+PAPER_TABLE = {
+    "mountaincar": {"K=0": (-188.9, 0.7), "K=16": (-166.0, 1.4), "K=32": (-170.0, 1.4),
+                    "DEC": (-166.7, 1.3), "INC": (-168.0, 1.4), "INC-DEC": (-165.8, 1.4),
+                    "META": (-160.0, 1.3)},
+    "acrobot": {"K=0": (-151.3, 3.4), "K=16": (-142.8, 4.0), "K=32": (-148.1, 3.9),
+                "DEC": (-148.0, 3.9), "INC": (-144.6, 4.1), "INC-DEC": (-140.5, 3.7),
+                "META": (-130.7, 3.5)},
+}
+
+
+def mean_se(x) -> tuple[float, float]:
+    """Mean and standard error (ddof 1; SE 0 for a single value)."""
+    x = np.asarray(x, np.float64)
+    se = float(x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
+    return float(x.mean()), se
+
+
+def table_markdown(env: str, results: dict, approaches) -> str:
+    """A markdown table in the layout of the paper's Table 1, ours above the paper's."""
+    cols = [a for a in approaches if a in results]
+    head = "| | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols) + "\n"
+    ours = []
+    for a in cols:
+        m, se = mean_se(results[a]["score"])
+        ours.append(f"{m:.1f} ± {se:.1f}")
+    paper = [f"{PAPER_TABLE[env][a][0]} ± {PAPER_TABLE[env][a][1]}" for a in cols]
+    n = {len(np.asarray(results[a]["score"])) for a in cols}
+    return (head + f"| ours ({env}, n = {', '.join(map(str, sorted(n)))}) | " + " | ".join(ours)
+            + " |\n" + "| paper (n = 100) | " + " | ".join(paper) + " |\n")
+
+
+def _figure_bytes(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def figures(env: str, results: dict, train_records, out: str) -> list[str]:
+    """Learning curves, META's K per phase, and the meta-training curve (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    os.makedirs(os.path.join(out, "figures"), exist_ok=True)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for a, r in results.items():
+        curve = np.asarray(r["stats.eval_return"], np.float64)  # [runs, phases]
+        steps = np.asarray(r["stats.step"])[0]
+        m = curve.mean(0)
+        se = curve.std(0, ddof=1) / math.sqrt(len(curve)) if len(curve) > 1 else 0 * m
+        ax.plot(steps, m, label=a)
+        ax.fill_between(steps, m - se, m + se, alpha=0.2)
+    ax.set(xlabel="real env steps", ylabel="greedy evaluation return",
+           title=f"{env} (paper-test): mean ± SE over runs")
+    ax.legend(fontsize=8)
+    path = os.path.join(out, "figures", "learning_curves.png")
+    atomic_write_bytes(path, _figure_bytes(fig))
+    plt.close(fig)
+    written.append(path)
+
+    if "META" in results:
+        ks = np.asarray(results["META"]["rollout_lengths"], np.float64)  # [runs, decisions]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        x = np.arange(1, ks.shape[1] + 1)
+        ax.plot(x, ks.mean(0), color="C6")
+        ax.fill_between(x, ks.mean(0) - ks.std(0), ks.mean(0) + ks.std(0), alpha=0.25, color="C6")
+        ax.set(xlabel="decision (phase end)", ylabel="rollout length K", ylim=(-1, 33),
+               title=f"{env}: metareasoner's K (mean ± std over test runs)")
+        path = os.path.join(out, "figures", "meta_rollout_length.png")
+        atomic_write_bytes(path, _figure_bytes(fig))
+        plt.close(fig)
+        written.append(path)
+
+    if train_records:
+        score = np.asarray(train_records["score"], np.float64)
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(np.arange(1, len(score) + 1), score, ".", alpha=0.3, label="per meta-episode")
+        w = max(1, min(50, len(score) // 5))
+        smooth = np.convolve(score, np.ones(w) / w, mode="valid")
+        ax.plot(np.arange(w, len(score) + 1), smooth, label=f"moving mean ({w})")
+        ax.set(xlabel="meta-episode", ylabel="final score (paper-train)",
+               title=f"{env}: metareasoner training")
+        ax.legend(fontsize=8)
+        path = os.path.join(out, "figures", "meta_training.png")
+        atomic_write_bytes(path, _figure_bytes(fig))
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def _jsonable(records: dict) -> dict:
+    return {k: np.asarray(v).tolist() for k, v in records.items()}
+
+
+def write_all(config, out: str, results: dict, train_records) -> None:
+    """results.md, results.json, runs.csv, phases.csv and figures/ under ``out``."""
+    approaches = [a for a in config.approaches if a in results]
+    table = table_markdown(config.env, results, approaches)
+    summary = {a: dict(zip(("mean", "se"), mean_se(results[a]["score"]))) for a in approaches}
+    atomic_write_text(os.path.join(out, "results.json"), json.dumps({
+        "env": config.env, "preset": config.preset, "summary": summary,
+        "paper": PAPER_TABLE[config.env],
+        "runs": {a: _jsonable(results[a]) for a in approaches},
+        "meta_training": _jsonable(train_records) if train_records else None,
+    }))
+    rows = io.StringIO()
+    w = csv.writer(rows)
+    w.writerow(["approach", "run", "score"])
+    for a in approaches:
+        for i, s in enumerate(np.asarray(results[a]["score"]).tolist()):
+            w.writerow([a, i, s])
+    atomic_write_text(os.path.join(out, "runs.csv"), rows.getvalue())
+    rows = io.StringIO()
+    w = csv.writer(rows)
+    fields = sorted(k for k in results[approaches[0]] if k.startswith("stats."))
+    w.writerow(["approach", "run", "phase", "rollout_length_chosen"] + [f[6:] for f in fields])
+    for a in approaches:
+        r = results[a]
+        ks = np.asarray(r["rollout_lengths"])
+        cols = [np.asarray(r[f]) for f in fields]
+        for i in range(ks.shape[0]):
+            for p in range(ks.shape[1]):
+                w.writerow([a, i, p + 1, int(ks[i, p])] + [c[i, p].item() for c in cols])
+    atomic_write_text(os.path.join(out, "phases.csv"), rows.getvalue())
+    pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out)
+    md = (f"# {config.env}: {config.preset} preset\n\nFinal greedy evaluation on "
+          f"`paper-test` (mean ± SE over runs; 100 episodes each).\n\n{table}\n"
+          + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
+    atomic_write_text(os.path.join(out, "results.md"), md)
+    print(table)

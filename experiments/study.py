@@ -1,0 +1,152 @@
+"""The study's stages: `train`, `evaluate`, `report` (driven by `experiments.run`).
+
+Seeds: meta-training batch j uses run keys ``split(fold_in(PRNGKey(seed), j), B)``;
+evaluation batch j uses ``split(fold_in(PRNGKey(seed + EVAL_SEED_OFFSET), j), b)`` for
+*every* approach, so all approaches are scored on the same inner seeds (common random
+numbers) and no evaluation seed was seen in training.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+from tqdm import tqdm
+
+from experiments import checkpoint
+from experiments.checkpoint import CheckpointError
+from rlmeta import schedules
+from rlmeta.dyna import make_dyna
+from rlmeta.envs import make
+from rlmeta.meta import make_meta_trainer
+
+EVAL_SEED_OFFSET = 1_000_003
+TRAIN_CKPT = os.path.join("train", "checkpoint.msgpack")
+EVAL_CKPT = os.path.join("evaluate", "checkpoint.msgpack")
+
+
+def _setup(config, preset):
+    env, params = make(config.env, preset)
+    dyna = make_dyna(env, config.dyna)
+    trainer = make_meta_trainer(dyna, config.meta, params.max_steps_in_episode)
+    return env, params, dyna, trainer
+
+
+def _append(records, new):
+    """Concatenate dicts of arrays along axis 0."""
+    new = {k: np.asarray(v) for k, v in new.items()}
+    if not records:
+        return new
+    return {k: np.concatenate([np.asarray(records[k]), new[k]]) for k in new}
+
+
+def _stats_dict(stats, prefix="stats."):
+    return {prefix + f: np.asarray(getattr(stats, f)) for f in stats.__dataclass_fields__}
+
+
+def load_train(config, out, trainer):
+    """``(meta_state, next_batch, records)`` from the training checkpoint (or fresh)."""
+    meta = trainer.init(jax.random.PRNGKey(config.seed))
+    path = os.path.join(out, TRAIN_CKPT)
+    if not os.path.exists(path):
+        return meta, 0, {}
+    saved = checkpoint.load(path)
+    try:
+        meta = serialization.from_state_dict(meta, saved["meta"])
+        return meta, int(saved["next_batch"]), dict(saved["records"])
+    except (KeyError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{path} does not match this study ({e})") from None
+
+
+def train(config, out):
+    """Meta-train for ``config.meta_episodes`` on paper-train, checkpointing every batch."""
+    _, params, _, trainer = _setup(config, "paper-train")
+    b = config.meta.batch_size
+    num_batches = config.meta_episodes // b
+    meta, start, records = load_train(config, out, trainer)
+    if start >= num_batches:
+        return
+    play = jax.jit(trainer.play, static_argnums=4)
+    root = jax.random.PRNGKey(config.seed)
+    with tqdm(total=config.meta_episodes, initial=start * b, desc="meta-train", unit="ep",
+              disable=not config.progress, dynamic_ncols=True) as bar:
+        for j in range(start, num_batches):
+            keys = jax.random.split(jax.random.fold_in(root, j), b)
+            epsilon = float(config.meta.epsilon(int(meta.episodes)))
+            t0 = time.time()
+            meta, episodes = play(meta, keys, params, epsilon, True)
+            new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
+                   "actions": episodes.actions, "rewards": episodes.rewards,
+                   "epsilon": np.full((b,), epsilon, np.float32),
+                   **_stats_dict(episodes.stats)}
+            records = _append(records, new)
+            checkpoint.save(os.path.join(out, TRAIN_CKPT),
+                            {"meta": meta, "next_batch": j + 1, "records": records})
+            bar.update(b)
+            bar.write(f"meta-batch {j + 1}/{num_batches}: score {np.mean(episodes.score):.1f}, "
+                      f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
+                      f"{time.time() - t0:.0f}s")
+
+
+def _heuristic_runner(dyna):
+    return jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))
+
+
+def evaluate(config, out):
+    """Score every approach with ``eval_runs`` inner runs on paper-test."""
+    _, params, dyna, trainer = _setup(config, "paper-test")
+    path = os.path.join(out, EVAL_CKPT)
+    done = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+    b = config.eval_batch_size
+    num_batches = config.eval_runs // b
+    total = len(config.approaches) * config.eval_runs
+    finished = sum(len(np.asarray(done[a]["score"])) for a in done if a in config.approaches)
+    root = jax.random.PRNGKey(config.seed + EVAL_SEED_OFFSET)
+    run_heuristic = play = frozen = None
+    with tqdm(total=total, initial=finished, desc="evaluate", unit="run",
+              disable=not config.progress, dynamic_ncols=True) as bar:
+        for approach in config.approaches:
+            records = dict(done.get(approach, {}))
+            start = len(np.asarray(records["score"])) // b if records else 0
+            for j in range(start, num_batches):
+                keys = jax.random.split(jax.random.fold_in(root, j), b)
+                if approach == "META":
+                    if frozen is None:
+                        meta, next_batch, _ = load_train(config, out, trainer)
+                        if next_batch * config.meta.batch_size < config.meta_episodes:
+                            raise CheckpointError(
+                                "the metareasoner is not trained yet: run --stage train first")
+                        frozen, play = meta, jax.jit(trainer.play, static_argnums=4)
+                    _, episodes = play(frozen, keys, params, 0.0, False)
+                    new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
+                           **_stats_dict(episodes.stats)}
+                else:
+                    run_heuristic = run_heuristic or _heuristic_runner(dyna)
+                    ks = schedules.rollout_lengths(approach, config.dyna.num_phases)
+                    _, stats, score = run_heuristic(keys, params, ks)
+                    new = {"score": score, "rollout_lengths": jnp.tile(ks, (b, 1)),
+                           **_stats_dict(stats)}
+                records = _append(records, new)
+                done[approach] = records
+                checkpoint.save(path, {"results": done})
+                bar.update(b)
+                bar.write(f"{approach} batch {j + 1}/{num_batches}: "
+                          f"mean score {np.mean(np.asarray(new['score'])):.1f}")
+
+
+def report(config, out):
+    """Write the results table, CSV/JSON and figures from the checkpoints."""
+    from experiments import report as reporting
+
+    eval_path = os.path.join(out, EVAL_CKPT)
+    if not os.path.exists(eval_path):
+        raise CheckpointError(f"no evaluation results in {out}: run --stage evaluate first")
+    results = dict(checkpoint.load(eval_path)["results"])
+    train_records = None
+    if os.path.exists(os.path.join(out, TRAIN_CKPT)):
+        train_records = dict(checkpoint.load(os.path.join(out, TRAIN_CKPT))["records"])
+    reporting.write_all(config, out, results, train_records)

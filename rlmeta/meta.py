@@ -1,0 +1,233 @@
+"""The meta-level MDP and the DQN metareasoner (paper section 4, appendix 10.3; SPEC 3-4).
+
+Meta-MDP: one meta-episode is one Dyna-DQN run. Decision i (after phase i) sees
+``features(stats_i, K, ...)``, picks UP / DOWN / NOOP on the rollout length K (K starts at
+0) and receives ``J_{i+1} - J_i``; the last decision receives ``score - J_{N/P}``, so the
+undiscounted meta-return telescopes to ``score - J_1``.
+
+The metareasoner is a double DQN (the same kernel as the inner agent) acting on a batch
+of B meta-states at once. `make_meta_trainer` returns a pure function that plays one
+batch of B meta-episodes (B `vmap`ped inner runs with their own seeds) and learns from
+every decision's B transitions; the caller loops over batches and checkpoints between.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from rlmeta import buffer as replay
+from rlmeta.buffer import BufferState, Transition
+from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
+from rlmeta.dyna import Dyna, PhaseStats
+
+UP, DOWN, NOOP = 0, 1, 2
+NUM_META_ACTIONS = 3
+NUM_FEATURES = 5
+
+
+def apply_action(rollout_length, action, max_rollout_length: int = 32):
+    """UP: K <- min(cap, ceil(1.5 K)) if K > 0 else 1; DOWN: floor(K / 2) if K > 1 else 0."""
+    k = jnp.asarray(rollout_length, jnp.int32)
+    up = jnp.where(k > 0, jnp.minimum(max_rollout_length, (3 * k + 1) // 2), 1)
+    down = jnp.where(k > 1, k // 2, 0)
+    return jnp.select([action == UP, action == DOWN], [up, down], k).astype(jnp.int32)
+
+
+def features(stats: PhaseStats, rollout_length, total_steps: int, episode_limit: int,
+             max_rollout_length: int = 32) -> jax.Array:
+    """The normalised meta-state ``[5]``: remaining budget (N - t) / N, K / cap, and J,
+    return error, length error each divided by the episode step limit."""
+    scale = float(episode_limit)
+    return jnp.stack([
+        (total_steps - stats.step) / total_steps,
+        jnp.asarray(rollout_length, jnp.float32) / max_rollout_length,
+        stats.mean_return / scale,
+        stats.return_error / scale,
+        stats.length_error / scale,
+    ]).astype(jnp.float32)
+
+
+def meta_return(rewards) -> jax.Array:
+    """Undiscounted sum of one meta-episode's rewards ``[num_decisions]``."""
+    return jnp.sum(rewards)
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaConfig:
+    """Metareasoner hyperparameters (defaults: the paper's appendix 10.3).
+
+    Attributes:
+      dqn: the meta-DQN ([64, 32], Adam 1e-4, batch 32, gamma 0.99, double Q). Its
+        ``target_update_period`` is unused: targets are copied by meta-episode count.
+      updates_per_transition: gradient updates per meta-transition (10).
+      target_copy_episodes: copy online -> target every this many meta-episodes.
+      epsilon_start, epsilon_end, epsilon_decay_begin, epsilon_decay_episodes: epsilon
+        as a function of the meta-episode count.
+      batch_size: B, meta-episodes played in parallel (one vmapped batch of inner runs).
+      reward_scale: rewards are divided by the episode step limit times this (a positive
+        rescaling, which leaves the optimal meta-policy unchanged).
+      replay_capacity: meta-transitions kept (the default keeps all of 2000 episodes).
+    """
+
+    dqn: DQNConfig = DQNConfig(target_update_period=2**30)
+    updates_per_transition: int = 10
+    target_copy_episodes: int = 10
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.15
+    epsilon_decay_begin: int = 25
+    epsilon_decay_episodes: int = 25
+    batch_size: int = 10
+    reward_scale: float = 1.0
+    replay_capacity: int = 2000 * 15
+
+    def __post_init__(self):
+        if self.batch_size < 1 or self.updates_per_transition < 0:
+            raise ValueError("batch_size must be >= 1 and updates_per_transition >= 0")
+        if self.target_copy_episodes < 1 or self.replay_capacity < 1:
+            raise ValueError("target_copy_episodes and replay_capacity must be >= 1")
+
+    def epsilon(self, episodes_done):
+        """Exploration epsilon for a batch that starts after ``episodes_done`` episodes."""
+        return linear_schedule(episodes_done, self.epsilon_start, self.epsilon_end,
+                               self.epsilon_decay_begin, self.epsilon_decay_episodes)
+
+
+@struct.dataclass
+class MetaState:
+    """The metareasoner's learning state (what a checkpoint holds, with the key)."""
+
+    agent: DQNState
+    replay: BufferState
+    episodes: jax.Array  # int32 meta-episodes completed
+    key: jax.Array
+
+
+@struct.dataclass
+class MetaEpisodes:
+    """What one batch of B meta-episodes reports (leading axis B; ``[B, D]`` per decision)."""
+
+    score: jax.Array  # [B] final evaluation of each inner run
+    rollout_lengths: jax.Array  # [B, D] K chosen at each decision
+    actions: jax.Array  # [B, D]
+    rewards: jax.Array  # [B, D] (unscaled: J differences)
+    stats: PhaseStats  # [B, D] each phase's statistics (learning curves)
+
+
+class MetaTrainer(NamedTuple):
+    init: Callable  # (key) -> MetaState
+    play: Callable  # (meta_state, keys [B], env_params, epsilon, learn: bool) -> (meta_state, MetaEpisodes)
+    greedy_rollout_lengths: Callable  # (params, features [B, 5]) -> actions
+    config: MetaConfig
+
+
+def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int) -> MetaTrainer:
+    """The metareasoner over inner runs of ``dyna`` (``episode_limit``: env step limit)."""
+    dqn = make_dqn(config.dqn, NUM_FEATURES, NUM_META_ACTIONS)
+    inner = dyna.config
+    num_decisions = inner.num_phases
+    cap = inner.max_rollout_length
+    reward_scale = 1.0 / (episode_limit * config.reward_scale)
+
+    def init(key) -> MetaState:
+        k_agent, k_run = jax.random.split(key)
+        return MetaState(
+            agent=dqn.init(k_agent),
+            replay=replay.init(config.replay_capacity, NUM_FEATURES),
+            episodes=jnp.zeros((), jnp.int32),
+            key=k_run,
+        )
+
+    feats = jax.vmap(lambda s, k: features(s, k, inner.total_steps, episode_limit, cap))
+    run_phase = jax.vmap(dyna.run_phase)
+    plan = jax.vmap(dyna.plan)
+    evaluate = jax.vmap(dyna.evaluate, in_axes=(0, 0, None))
+
+    def learn(agent, buf, transitions: Transition, key):
+        """Add the B transitions; 10 updates per transition, one after each addition's batch."""
+        b = transitions.obs.shape[0]
+        buf = jax.lax.fori_loop(
+            0, b, lambda i, buf: replay.add(buf, jax.tree.map(lambda x: x[i], transitions)), buf
+        )
+
+        def update(agent, k):
+            batch = replay.sample(buf, k, config.dqn.batch_size, NUM_FEATURES)
+            return dqn.update(agent, batch)[0], None
+
+        keys = jax.random.split(key, b * config.updates_per_transition)
+        agent, _ = jax.lax.scan(update, agent, keys)
+        return agent, buf
+
+    def play(meta: MetaState, run_keys, env_params, epsilon, learn_flag: bool = True):
+        """Play B = ``len(run_keys)`` meta-episodes; learn from them if ``learn_flag``.
+
+        ``env_params`` is one params object (shared) — every run trains on it.
+        """
+        b = run_keys.shape[0]
+        chex.assert_shape(run_keys, (b, 2))
+        init_keys, eval_keys = jax.vmap(jax.random.split, out_axes=1)(run_keys)
+        states = jax.vmap(dyna.init, in_axes=(0, None))(init_keys, env_params)
+        states, stats = run_phase(states, jnp.zeros((b,), jnp.int32))
+        k = jnp.zeros((b,), jnp.int32)
+        obs = feats(stats, k)
+
+        def decide(carry, i):
+            meta, states, stats, k, obs = carry
+            key, act_key, learn_key = jax.random.split(meta.key, 3)
+            actions = jax.vmap(dqn.act, in_axes=(None, 0, 0, None))(
+                meta.agent.params, jax.random.split(act_key, b), obs, epsilon
+            )
+            k_next = apply_action(k, actions, cap)
+            last = i == num_decisions - 1
+
+            def step_phase(states):
+                states, new_stats = run_phase(states, k_next)
+                return states, new_stats, new_stats.mean_return, jnp.full((b,), jnp.nan)
+
+            def finish(states):
+                states, _ = plan(states, k_next)
+                score = evaluate(states, eval_keys, inner.final_eval_episodes)
+                return states, stats, score, score
+
+            states, new_stats, next_j, score = jax.lax.cond(last, finish, step_phase, states)
+            reward = next_j - stats.mean_return
+            next_obs = feats(new_stats, k_next)
+            transitions = Transition(obs, actions, reward * reward_scale, next_obs,
+                                     jnp.full((b,), last, jnp.float32))
+            agent, buf = meta.agent, meta.replay
+            if learn_flag:
+                agent, buf = learn(agent, buf, transitions, learn_key)
+            meta = meta.replace(agent=agent, replay=buf, key=key)
+            out = (k_next, actions, reward, score, stats)
+            return (meta, states, new_stats, k_next, next_obs), out
+
+        (meta, _, _, _, _), (ks, actions, rewards, scores, per_stats) = jax.lax.scan(
+            decide, (meta, states, stats, k, obs), jnp.arange(num_decisions)
+        )
+        episodes = meta.episodes + b
+        if learn_flag:
+            # Copy the target whenever the count crosses a multiple of target_copy_episodes.
+            copy = episodes // config.target_copy_episodes > meta.episodes // config.target_copy_episodes
+            agent = meta.agent
+            meta = meta.replace(agent=agent.replace(target_params=jax.tree.map(
+                lambda p, t: jnp.where(copy, p, t), agent.params, agent.target_params)))
+        meta = meta.replace(episodes=episodes)
+        swap = lambda x: jnp.swapaxes(x, 0, 1)
+        result = MetaEpisodes(
+            score=scores[-1],
+            rollout_lengths=swap(ks),
+            actions=swap(actions),
+            rewards=swap(rewards),
+            stats=jax.tree.map(swap, per_stats),
+        )
+        return meta, result
+
+    def greedy_actions(params, obs):
+        return jnp.argmax(dqn.q_values(params, obs), axis=-1)
+
+    return MetaTrainer(init=init, play=play, greedy_rollout_lengths=greedy_actions, config=config)
