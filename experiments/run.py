@@ -28,8 +28,13 @@ Approach = Literal["K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META"]
 ENVS = ("mountaincar", "acrobot")
 PRESETS = ("paper", "small", "smoke")
 
-# Import-light: the config classes are needed for --help and validation, which must not
-# wait on jax tracing; jax itself is imported by them but nothing is compiled here.
+# One XLA CPU device per core, so a batch of runs is split over the cores
+# (rlmeta.parallel); must happen before jax initialises its backend.
+from rlmeta.parallel import host_device_flag  # noqa: E402
+
+host_device_flag()
+
+# The config classes are needed for --help and validation; nothing is compiled for them.
 from rlmeta.dqn import DQNConfig  # noqa: E402
 from rlmeta.dyna import DynaConfig  # noqa: E402
 from rlmeta.meta import MetaConfig  # noqa: E402

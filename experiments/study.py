@@ -23,17 +23,19 @@ from rlmeta import schedules
 from rlmeta.dyna import make_dyna
 from rlmeta.envs import make
 from rlmeta.meta import make_meta_trainer
+from rlmeta.parallel import batch_mesh, shard_runs
 
 EVAL_SEED_OFFSET = 1_000_003
 TRAIN_CKPT = os.path.join("train", "checkpoint.msgpack")
 EVAL_CKPT = os.path.join("evaluate", "checkpoint.msgpack")
 
 
-def _setup(config, preset):
+def _setup(config, preset, batch_size):
     env, params = make(config.env, preset)
     dyna = make_dyna(env, config.dyna)
-    trainer = make_meta_trainer(dyna, config.meta, params.max_steps_in_episode)
-    return env, params, dyna, trainer
+    mesh = batch_mesh(batch_size)
+    trainer = make_meta_trainer(dyna, config.meta, params.max_steps_in_episode, mesh)
+    return env, params, dyna, trainer, mesh
 
 
 def _append(records, new):
@@ -64,7 +66,7 @@ def load_train(config, out, trainer):
 
 def train(config, out):
     """Meta-train for ``config.meta_episodes`` on paper-train, checkpointing every batch."""
-    _, params, _, trainer = _setup(config, "paper-train")
+    _, params, _, trainer, _ = _setup(config, "paper-train", config.meta.batch_size)
     b = config.meta.batch_size
     num_batches = config.meta_episodes // b
     meta, start, records = load_train(config, out, trainer)
@@ -92,13 +94,13 @@ def train(config, out):
                       f"{time.time() - t0:.0f}s")
 
 
-def _heuristic_runner(dyna):
-    return jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))
+def _heuristic_runner(dyna, mesh):
+    return jax.jit(shard_runs(dyna.run, (0, None, None), mesh))
 
 
 def evaluate(config, out):
     """Score every approach with ``eval_runs`` inner runs on paper-test."""
-    _, params, dyna, trainer = _setup(config, "paper-test")
+    _, params, dyna, trainer, mesh = _setup(config, "paper-test", config.eval_batch_size)
     path = os.path.join(out, EVAL_CKPT)
     done = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
     b = config.eval_batch_size
@@ -125,7 +127,7 @@ def evaluate(config, out):
                     new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                            **_stats_dict(episodes.stats)}
                 else:
-                    run_heuristic = run_heuristic or _heuristic_runner(dyna)
+                    run_heuristic = run_heuristic or _heuristic_runner(dyna, mesh)
                     ks = schedules.rollout_lengths(approach, config.dyna.num_phases)
                     _, stats, score = run_heuristic(keys, params, ks)
                     new = {"score": score, "rollout_lengths": jnp.tile(ks, (b, 1)),

@@ -25,6 +25,7 @@ from rlmeta import buffer as replay
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
 from rlmeta.dyna import Dyna, PhaseStats
+from rlmeta.parallel import shard_runs
 
 UP, DOWN, NOOP = 0, 1, 2
 NUM_META_ACTIONS = 3
@@ -126,8 +127,13 @@ class MetaTrainer(NamedTuple):
     config: MetaConfig
 
 
-def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int) -> MetaTrainer:
-    """The metareasoner over inner runs of ``dyna`` (``episode_limit``: env step limit)."""
+def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
+                      mesh=None) -> MetaTrainer:
+    """The metareasoner over inner runs of ``dyna`` (``episode_limit``: env step limit).
+
+    With a ``mesh`` (`rlmeta.parallel.batch_mesh`) the B inner runs are split over its
+    devices; the meta-DQN itself is small and runs replicated.
+    """
     dqn = make_dqn(config.dqn, NUM_FEATURES, NUM_META_ACTIONS)
     inner = dyna.config
     num_decisions = inner.num_phases
@@ -144,9 +150,11 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int) -> Met
         )
 
     feats = jax.vmap(lambda s, k: features(s, k, inner.total_steps, episode_limit, cap))
-    run_phase = jax.vmap(dyna.run_phase)
-    plan = jax.vmap(dyna.plan)
-    evaluate = jax.vmap(dyna.evaluate, in_axes=(0, 0, None))
+    run_phase = shard_runs(dyna.run_phase, (0, 0), mesh)
+    plan = shard_runs(dyna.plan, (0, 0), mesh)
+    num_eval = inner.final_eval_episodes
+    evaluate = shard_runs(lambda s, k: dyna.evaluate(s, k, num_eval), (0, 0), mesh)
+    init_runs = shard_runs(dyna.init, (0, None), mesh)
 
     def learn(agent, buf, transitions: Transition, key):
         """Add the B transitions; 10 updates per transition, one after each addition's batch."""
@@ -171,7 +179,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int) -> Met
         b = run_keys.shape[0]
         chex.assert_shape(run_keys, (b, 2))
         init_keys, eval_keys = jax.vmap(jax.random.split, out_axes=1)(run_keys)
-        states = jax.vmap(dyna.init, in_axes=(0, None))(init_keys, env_params)
+        states = init_runs(init_keys, env_params)
         states, stats = run_phase(states, jnp.zeros((b,), jnp.int32))
         k = jnp.zeros((b,), jnp.int32)
         obs = feats(stats, k)
@@ -191,7 +199,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int) -> Met
 
             def finish(states):
                 states, _ = plan(states, k_next)
-                score = evaluate(states, eval_keys, inner.final_eval_episodes)
+                score = evaluate(states, eval_keys)
                 return states, stats, score, score
 
             states, new_stats, next_j, score = jax.lax.cond(last, finish, step_phase, states)

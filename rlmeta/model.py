@@ -13,7 +13,9 @@ Choices SPEC leaves open (also in docs/protocol.md):
   validation transition, forever. A transition never moves from validation to training,
   so the warm-started model is never validated on data it trained on.
 - An epoch is one pass over the training transitions in a fresh random order (the last
-  minibatch wraps around). Training stops at the first epoch whose validation loss
+  minibatch wraps around): one random permutation per training (a sort of random keys),
+  composed each epoch with a fresh random affine bijection ``j -> (a j + c) mod n``, so
+  each epoch has new minibatches without a sort per epoch (the sort was 30% of training). Training stops at the first epoch whose validation loss
   (sum of the three losses) is higher than the previous epoch's (the first epoch is
   compared with the warm-started model's loss) and keeps the model from before that
   epoch; at most ``max_epochs`` epochs.
@@ -35,6 +37,33 @@ from rlmeta.buffer import Transition
 from rlmeta.networks import MLP
 
 VALIDATION_EVERY = 5  # every fifth transition validates: the 80/20 split
+_AFFINE_LIMIT = 1 << 20  # `_affine_permute` is exact for sets up to this size
+
+
+def _primes_above(start: int, count: int) -> list[int]:
+    found, n = [], start
+    while len(found) < count:
+        n += 1
+        if all(n % d for d in range(2, int(n**0.5) + 1)):
+            found.append(n)
+    return found
+
+
+# Multipliers of the per-epoch affine bijections: primes > any set size, hence coprime.
+_PRIMES = _primes_above(_AFFINE_LIMIT, 64)
+
+
+def _affine_permute(i, key, n):
+    """A random bijection of [0, n): ``(a * i + c) mod n`` with ``a`` coprime to ``n``.
+
+    int32-exact for ``n <= 2**20`` (the product is split into 10-bit halves).
+    """
+    k_a, k_c = jax.random.split(key)
+    n = jnp.maximum(n, 1)
+    a = jnp.asarray(_PRIMES, jnp.int32)[jax.random.randint(k_a, (), 0, len(_PRIMES))] % n
+    c = jax.random.randint(k_c, (), 0, n)
+    hi, lo = i // 1024, i % 1024
+    return (((a * hi) % n) * 1024 % n + a * lo % n + c) % n
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +185,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
     def train(state: ModelState, buf: replay.BufferState, key):
         """Train on all of ``buf`` with early stopping; returns ``(state, TrainInfo)``."""
         capacity = buf.data.shape[0]
+        if capacity > _AFFINE_LIMIT:
+            raise ValueError(f"buffer capacity {capacity} exceeds {_AFFINE_LIMIT}")
         # Static bound on training positions; the dynamic counts depend on buf.size.
         train_capacity = capacity - capacity // VALIDATION_EVERY
         num_val = buf.size // VALIDATION_EVERY
@@ -180,14 +211,18 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
             total = jax.lax.fori_loop(0, num_chunks, body, jnp.zeros((), jnp.float32))
             return total / jnp.maximum(num_val, 1).astype(jnp.float32)
 
-        def epoch(params, opt_state, key):
-            scores = jax.random.uniform(key, (train_capacity,))
-            scores = jnp.where(jnp.arange(train_capacity) < num_train, scores, 2.0)
-            order = jnp.argsort(scores)  # first num_train entries: a random permutation
+        # One random permutation of the training ordinals per training ...
+        key, perm_key = jax.random.split(key)
+        scores = jax.random.uniform(perm_key, (train_capacity,))
+        scores = jnp.where(jnp.arange(train_capacity) < num_train, scores, 2.0)
+        order = jnp.argsort(scores)  # first num_train entries: a random permutation
 
+        def epoch(params, opt_state, key):
             def step(b, carry):
                 params, opt_state = carry
                 pos = (b * batch_size + jnp.arange(batch_size)) % jnp.maximum(num_train, 1)
+                # ... re-shuffled each epoch by a random affine bijection of positions.
+                pos = _affine_permute(pos, key, num_train)
                 rows = jnp.take(buf.data, train_index(order[pos]), axis=0)
                 grads = jax.grad(loss)(params, normalizer, replay.unpack(rows, obs_size))
                 updates, opt_state = optimizer.update(grads, opt_state, params)

@@ -1,14 +1,20 @@
-"""Shard a batch of independent runs over every available device (a 1-D mesh).
+"""Run a batch of independent runs over every available device (a 1-D mesh).
 
-The runs of a `vmap`ped batch never interact, so splitting the leading batch axis over
-devices changes no result: the same command uses one CPU, both cores of a laptop (with
-``XLA_FLAGS=--xla_force_host_platform_device_count=2``), or 8 GPUs. `jit` propagates the
-input sharding through the computation.
+The runs of a `vmap`ped batch never interact, so each device can run its slice of the
+batch alone: `shard_runs` wraps ``vmap(fn)`` in `jax.shard_map` over a mesh on the batch
+axis. Each device then executes its own loops (a vmapped `while_loop` stops when *its*
+runs are done, with no cross-device synchronisation), which is what lets the two cores
+of a laptop work in parallel with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``
+(measured 2.25x over one device for Dyna phases), and the same code spans 8 GPUs.
+
+Results per run do not depend on how the batch is split, up to float rounding in
+batched kernels (tests/test_parallel.py compares sharded and single-device runs).
 """
 
 from __future__ import annotations
 
 import os
+from typing import Callable, Sequence
 
 import jax
 import numpy as np
@@ -18,8 +24,9 @@ BATCH_AXIS = "batch"
 
 
 def host_device_flag(count: int | None = None) -> None:
-    """Ask XLA for ``count`` CPU devices (default: one per core). Call before importing
-    jax's backend, e.g. at the top of a script; a no-op if XLA_FLAGS already sets it."""
+    """Ask XLA for ``count`` CPU devices (default: one per core). Effective only before
+    jax initialises its backend (call it first thing in a script); a no-op if XLA_FLAGS
+    already sets a device count."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         count = count or os.cpu_count() or 1
@@ -35,12 +42,22 @@ def batch_mesh(batch_size: int, devices=None) -> Mesh:
     return Mesh(np.array(devices[:n]), (BATCH_AXIS,))
 
 
+def shard_runs(fn: Callable, in_axes: Sequence[int | None], mesh: Mesh | None) -> Callable:
+    """``vmap(fn, in_axes)`` with its batch split over ``mesh`` (plain vmap if None).
+
+    Arguments with axis 0 are split over the mesh, ``None`` ones are replicated; every
+    output has the batch axis first. The result is not jitted: the caller decides.
+    """
+    batched = jax.vmap(fn, in_axes=tuple(in_axes))
+    if mesh is None or mesh.size == 1:
+        return batched
+    specs = tuple(PartitionSpec(BATCH_AXIS) if a == 0 else PartitionSpec() for a in in_axes)
+    if any(a not in (0, None) for a in in_axes):
+        raise ValueError(f"in_axes must be 0 or None, got {in_axes}")
+    return jax.shard_map(batched, mesh=mesh, in_specs=specs,
+                         out_specs=PartitionSpec(BATCH_AXIS), check_vma=False)
+
+
 def shard_batch(tree, mesh: Mesh):
     """Place every leaf's leading (batch) axis across ``mesh``."""
-    sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
-    return jax.device_put(tree, sharding)
-
-
-def replicate(tree, mesh: Mesh):
-    """Place a copy of every leaf on each device of ``mesh``."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))

@@ -26,6 +26,8 @@ def run_env(tmp_path_factory):
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""),
+        # The CLI splits batches over one CPU device per core; fix it at 2 (CI has 2).
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
     )
     return env
 
