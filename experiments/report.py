@@ -44,10 +44,16 @@ def table_markdown(env: str, results: dict, approaches) -> str:
             + " |\n" + "| paper (n = 100) | " + " | ".join(paper) + " |\n")
 
 
-def _figure_bytes(fig) -> bytes:
+def _save(fig, out: str, name: str) -> str:
+    """Write ``fig`` atomically as ``out/figures/name`` (PNG) and close it."""
+    import matplotlib.pyplot as plt
+
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    return buf.getvalue()
+    plt.close(fig)
+    path = os.path.join(out, "figures", name)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
 
 
 def figures(env: str, results: dict, train_records, out: str) -> list[str]:
@@ -58,7 +64,6 @@ def figures(env: str, results: dict, train_records, out: str) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
-    os.makedirs(os.path.join(out, "figures"), exist_ok=True)
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for a, r in results.items():
@@ -71,10 +76,7 @@ def figures(env: str, results: dict, train_records, out: str) -> list[str]:
     ax.set(xlabel="real env steps", ylabel="greedy evaluation return",
            title=f"{env} (paper-test): mean ± SE over runs")
     ax.legend(fontsize=8)
-    path = os.path.join(out, "figures", "learning_curves.png")
-    atomic_write_bytes(path, _figure_bytes(fig))
-    plt.close(fig)
-    written.append(path)
+    written.append(_save(fig, out, "learning_curves.png"))
 
     if "META" in results:
         ks = np.asarray(results["META"]["rollout_lengths"], np.float64)  # [runs, decisions]
@@ -84,10 +86,7 @@ def figures(env: str, results: dict, train_records, out: str) -> list[str]:
         ax.fill_between(x, ks.mean(0) - ks.std(0), ks.mean(0) + ks.std(0), alpha=0.25, color="C6")
         ax.set(xlabel="decision (phase end)", ylabel="rollout length K", ylim=(-1, 33),
                title=f"{env}: metareasoner's K (mean ± std over test runs)")
-        path = os.path.join(out, "figures", "meta_rollout_length.png")
-        atomic_write_bytes(path, _figure_bytes(fig))
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(fig, out, "meta_rollout_length.png"))
 
     if train_records:
         score = np.asarray(train_records["score"], np.float64)
@@ -99,10 +98,7 @@ def figures(env: str, results: dict, train_records, out: str) -> list[str]:
         ax.set(xlabel="meta-episode", ylabel="final score (paper-train)",
                title=f"{env}: metareasoner training")
         ax.legend(fontsize=8)
-        path = os.path.join(out, "figures", "meta_training.png")
-        atomic_write_bytes(path, _figure_bytes(fig))
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(fig, out, "meta_training.png"))
     return written
 
 

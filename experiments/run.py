@@ -48,7 +48,7 @@ class StudyConfig:
     env: Literal["mountaincar", "acrobot"] = "acrobot"
     """Environment (trained on its paper-train preset, scored on paper-test)."""
     preset: Literal["paper", "small", "smoke"] = "paper"
-    """Defaults: paper (full protocol), small (~10 min on 2 cores), smoke (< 1 min)."""
+    """Defaults: paper (full protocol), small (~15 min on 2 cores), smoke (~1 min)."""
     out: str | None = None
     """Results directory (default: runs/<env>-<preset>)."""
     stage: Literal["all", "train", "evaluate", "report"] = "all"
@@ -82,12 +82,15 @@ def preset_config(env: str, preset: str) -> StudyConfig:
         return StudyConfig(env=env, preset=preset, dyna=dyna,
                            meta=MetaConfig(batch_size=10, replay_capacity=2000 * dyna.num_phases))
     if preset == "small":
-        dyna = DynaConfig(total_steps=20_000, phase_steps=2_000, epsilon_decay_begin=2_000,
-                          epsilon_decay_steps=2_000, curve_eval_episodes=5,
+        # 40k steps, 10 decisions: Acrobot starts to learn (and K matters) within this
+        # budget; MountainCar does not reach the goal this early under any K.
+        dyna = DynaConfig(total_steps=40_000, phase_steps=4_000, epsilon_decay_begin=4_000,
+                          epsilon_decay_steps=4_000, curve_eval_episodes=5,
                           final_eval_episodes=20, model=ModelConfig(max_epochs=10))
-        return StudyConfig(env=env, preset=preset, dyna=dyna, meta_episodes=160,
+        return StudyConfig(env=env, preset=preset, dyna=dyna, meta_episodes=96,
                            eval_runs=16, eval_batch_size=16,
-                           meta=MetaConfig(batch_size=16, replay_capacity=160 * 10,
+                           meta=MetaConfig(batch_size=16, replay_capacity=96 * 10,
+                                           epsilon_decay_begin=16, epsilon_decay_episodes=32,
                                            target_copy_episodes=16))
     dyna = DynaConfig(total_steps=600, phase_steps=200, epsilon_decay_begin=200,
                       epsilon_decay_steps=200, max_episodes_per_phase=8,

@@ -127,7 +127,7 @@ def _linear_system_buffer(key, n, noise):
 def test_model_learns_linear_dynamics_and_early_stops():
     config = ModelConfig(max_epochs=100)
     model = make_model(config, obs_size=2, num_actions=3)
-    buf, (a_mat, b_vec) = _linear_system_buffer(jax.random.PRNGKey(0), 4000, noise=0.02)
+    buf, (a_mat, b_vec) = _linear_system_buffer(jax.random.PRNGKey(0), 3000, noise=0.02)
     state = model.init(jax.random.PRNGKey(1))
     state, info = jax.jit(model.train)(state, buf, jax.random.PRNGKey(2))
     assert 1 <= int(info.epochs) < config.max_epochs  # stopped on a rise, not the cap

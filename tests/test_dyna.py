@@ -12,17 +12,7 @@ from rlmeta import buffer as replay
 from rlmeta.dqn import DQNConfig
 from rlmeta.dyna import DynaConfig, make_dyna
 from rlmeta.envs import make
-from rlmeta.model import ModelConfig
-
-
-def tiny_config(**overrides) -> DynaConfig:
-    """A run of 3 phases of 200 steps: seconds, not hours."""
-    base = dict(
-        total_steps=600, phase_steps=200, epsilon_decay_begin=200, epsilon_decay_steps=200,
-        max_episodes_per_phase=8, curve_eval_episodes=2, final_eval_episodes=4,
-        model=ModelConfig(max_epochs=3),
-    )
-    return DynaConfig(**{**base, **overrides})
+from helpers import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -181,3 +171,16 @@ def test_evaluate_is_greedy_and_deterministic(mountaincar):
     b = dyna.evaluate(state, jax.random.PRNGKey(1), 5)
     assert float(a) == float(b)
     assert -199.0 <= float(a) <= 0.0
+
+
+def test_unbatched_k_keeps_planning_a_real_branch(mountaincar):
+    """K passed unbatched keeps the planning cond (a K = 0 batch skips the synthetic
+    work); a batched K turns it into a select that computes both branches."""
+    env, params = mountaincar
+    dyna = make_dyna(env, tiny_config())
+    states = jax.vmap(dyna.init, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2),
+                                                    params)
+    unbatched = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(states, 0).compile()
+    batched = jax.jit(jax.vmap(dyna.plan)).lower(states, jnp.zeros(2, jnp.int32)).compile()
+    assert "conditional" in unbatched.as_text()
+    assert "conditional" not in batched.as_text()

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rlmeta.dyna import DynaConfig, PhaseStats, make_dyna
+from rlmeta.dyna import PhaseStats, make_dyna
+from helpers import tiny_config
 from rlmeta.envs import make
 from rlmeta.meta import DOWN, NOOP, UP, MetaConfig, apply_action, features, make_meta_trainer
 from rlmeta.model import ModelConfig
@@ -46,10 +47,7 @@ def test_features_normalised():
 @pytest.fixture(scope="module")
 def one_batch():
     env, params = make("mountaincar", "paper-train")
-    config = DynaConfig(total_steps=600, phase_steps=200, epsilon_decay_begin=200,
-                        epsilon_decay_steps=200, max_episodes_per_phase=8,
-                        curve_eval_episodes=2, final_eval_episodes=4,
-                        model=ModelConfig(max_epochs=2))
+    config = tiny_config(model=ModelConfig(max_epochs=2))
     dyna = make_dyna(env, config)
     trainer = make_meta_trainer(dyna, MetaConfig(batch_size=3, target_copy_episodes=2),
                                 params.max_steps_in_episode)

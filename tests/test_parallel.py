@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rlmeta.dyna import DynaConfig, make_dyna
+from rlmeta.dyna import make_dyna
+from helpers import tiny_config
 from rlmeta.envs import make
 from rlmeta.model import ModelConfig
 from rlmeta.parallel import batch_mesh, shard_runs
@@ -25,11 +26,8 @@ def test_batch_mesh_divides():
 
 
 def test_sharded_runs_equal_single_device():
-    env, params = make("acrobot", "paper-train")
-    config = DynaConfig(total_steps=400, phase_steps=200, epsilon_decay_begin=200,
-                        epsilon_decay_steps=200, max_episodes_per_phase=8,
-                        curve_eval_episodes=2, final_eval_episodes=4,
-                        model=ModelConfig(max_epochs=3))
+    env, params = make("mountaincar", "paper-train")
+    config = tiny_config(total_steps=400, model=ModelConfig(max_epochs=3))
     dyna = make_dyna(env, config)
     keys = jax.random.split(jax.random.PRNGKey(3), 8)
     ks = jnp.array([[0, 0], [0, 4], [0, 16], [0, 32]] * 2)
