@@ -65,6 +65,12 @@ class StudyConfig:
     """Approaches to score (the paper's Table 1 columns)."""
     progress: bool = True
     """Show progress bars."""
+    coordinator_address: str | None = None
+    """Multi-host runs: host:port of process 0 (jax.distributed; see docs/scaling.md)."""
+    num_processes: int = 1
+    """Multi-host runs: number of processes (one per host), all with the same options."""
+    process_id: int = 0
+    """Multi-host runs: this process's index in [0, num-processes)."""
     dyna: DynaConfig = DynaConfig()
     """The inner Dyna-DQN run."""
     meta: MetaConfig = MetaConfig()
@@ -72,7 +78,8 @@ class StudyConfig:
 
 
 # Fields that do not change results: a resumed command may differ in these.
-_NOT_IDENTITY = ("out", "stage", "progress")
+_NOT_IDENTITY = ("out", "stage", "progress", "coordinator_address", "num_processes",
+                 "process_id")
 
 
 def preset_config(env: str, preset: str) -> StudyConfig:
@@ -128,6 +135,16 @@ def validate(config: StudyConfig) -> None:
                          f"eval-batch-size ({config.eval_batch_size})")
     if not config.approaches or len(set(config.approaches)) != len(config.approaches):
         raise ValueError("approaches must be a non-empty list without repeats")
+    if config.num_processes < 1 or not 0 <= config.process_id < config.num_processes:
+        raise ValueError(f"need 0 <= process-id < num-processes, got {config.process_id} "
+                         f"and {config.num_processes}")
+    if config.num_processes > 1 and not config.coordinator_address:
+        raise ValueError("num-processes > 1 needs --coordinator-address host:port")
+    for name, size in (("meta.batch-size", config.meta.batch_size),
+                       ("eval-batch-size", config.eval_batch_size)):
+        if size % config.num_processes:
+            raise ValueError(f"{name} ({size}) must be a multiple of num-processes "
+                             f"({config.num_processes}): every process runs a part of a batch")
 
 
 def identity(config: StudyConfig) -> dict:
@@ -202,9 +219,28 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         config = parse(argv)
-        out = prepare_output(config)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    if config.num_processes > 1:
+        from rlmeta.parallel import initialize_distributed
+
+        initialize_distributed(config.coordinator_address, config.num_processes,
+                               config.process_id)
+    try:
+        # Process 0 checks and records the output directory; the others learn the outcome.
+        out = prepare_output(config) if config.process_id == 0 else output_dir(config)
+        error = None
+    except ValueError as e:
+        out, error = None, str(e)
+    if config.num_processes > 1:
+        import numpy as np
+        from jax.experimental import multihost_utils
+
+        failed = multihost_utils.broadcast_one_to_all(np.int32(error is not None))
+        error = error or ("process 0 rejected the output directory" if failed else None)
+    if error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     from experiments import study
     from experiments.checkpoint import CheckpointError
@@ -214,7 +250,7 @@ def main(argv=None) -> int:
             study.train(config, out)
         if config.stage in ("all", "evaluate"):
             study.evaluate(config, out)
-        if config.stage in ("all", "report"):
+        if config.stage in ("all", "report") and config.process_id == 0:
             study.report(config, out)
     except CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -4,6 +4,11 @@ Seeds: meta-training batch j uses run keys ``split(fold_in(PRNGKey(seed), j), B)
 evaluation batch j uses ``split(fold_in(PRNGKey(seed + EVAL_SEED_OFFSET), j), b)`` for
 *every* approach, so all approaches are scored on the same inner seeds (common random
 numbers) and no evaluation seed was seen in training.
+
+Several processes (docs/scaling.md): every process runs these same functions on the same
+inputs; results are gathered to every process (`to_host`), and only process 0 writes
+checkpoints and prints progress. ``--out`` must be on a filesystem all hosts share, so
+that every process resumes from the same checkpoint.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from rlmeta import schedules
 from rlmeta.dyna import make_dyna
 from rlmeta.envs import make
 from rlmeta.meta import make_meta_trainer
-from rlmeta.parallel import batch_mesh, shard_runs
+from rlmeta.parallel import batch_mesh, is_main_process, shard_runs, to_host
 
 EVAL_SEED_OFFSET = 1_000_003
 TRAIN_CKPT = os.path.join("train", "checkpoint.msgpack")
@@ -44,6 +49,16 @@ def _append(records, new):
     if not records:
         return new
     return {k: np.concatenate([np.asarray(records[k]), new[k]]) for k in new}
+
+
+def _save(path, tree):
+    if is_main_process():
+        checkpoint.save(path, tree)
+
+
+def _write(bar, line):
+    if is_main_process():
+        bar.write(line)
 
 
 def _stats_dict(stats, prefix="stats."):
@@ -75,21 +90,21 @@ def train(config, out):
     play = jax.jit(trainer.play, static_argnums=4)
     root = jax.random.PRNGKey(config.seed)
     with tqdm(total=config.meta_episodes, initial=start * b, desc="meta-train", unit="ep",
-              disable=not config.progress, dynamic_ncols=True) as bar:
+              disable=not (config.progress and is_main_process()), dynamic_ncols=True) as bar:
         for j in range(start, num_batches):
             keys = jax.random.split(jax.random.fold_in(root, j), b)
             epsilon = float(config.meta.epsilon(int(meta.episodes)))
             t0 = time.time()
-            meta, episodes = play(meta, keys, params, epsilon, True)
+            meta, episodes = to_host(play(meta, keys, params, epsilon, True))
             new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                    "actions": episodes.actions, "rewards": episodes.rewards,
                    "epsilon": np.full((b,), epsilon, np.float32),
                    **_stats_dict(episodes.stats)}
             records = _append(records, new)
-            checkpoint.save(os.path.join(out, TRAIN_CKPT),
+            _save(os.path.join(out, TRAIN_CKPT),
                             {"meta": meta, "next_batch": j + 1, "records": records})
             bar.update(b)
-            bar.write(f"meta-batch {j + 1}/{num_batches}: score {np.mean(episodes.score):.1f}, "
+            _write(bar, f"meta-batch {j + 1}/{num_batches}: score {np.mean(episodes.score):.1f}, "
                       f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
                       f"{time.time() - t0:.0f}s")
 
@@ -110,7 +125,7 @@ def evaluate(config, out):
     root = jax.random.PRNGKey(config.seed + EVAL_SEED_OFFSET)
     run_heuristic = play = frozen = None
     with tqdm(total=total, initial=finished, desc="evaluate", unit="run",
-              disable=not config.progress, dynamic_ncols=True) as bar:
+              disable=not (config.progress and is_main_process()), dynamic_ncols=True) as bar:
         for approach in config.approaches:
             records = dict(done.get(approach, {}))
             start = len(np.asarray(records["score"])) // b if records else 0
@@ -123,20 +138,20 @@ def evaluate(config, out):
                             raise CheckpointError(
                                 "the metareasoner is not trained yet: run --stage train first")
                         frozen, play = meta, jax.jit(trainer.play, static_argnums=4)
-                    _, episodes = play(frozen, keys, params, 0.0, False)
+                    episodes = to_host(play(frozen, keys, params, 0.0, False)[1])
                     new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                            **_stats_dict(episodes.stats)}
                 else:
                     run_heuristic = run_heuristic or _heuristic_runner(dyna, mesh)
                     ks = schedules.rollout_lengths(approach, config.dyna.num_phases)
-                    _, stats, score = run_heuristic(keys, params, ks)
+                    stats, score = to_host(run_heuristic(keys, params, ks)[1:])
                     new = {"score": score, "rollout_lengths": jnp.tile(ks, (b, 1)),
                            **_stats_dict(stats)}
                 records = _append(records, new)
                 done[approach] = records
-                checkpoint.save(path, {"results": done})
+                _save(path, {"results": done})
                 bar.update(b)
-                bar.write(f"{approach} batch {j + 1}/{num_batches}: "
+                _write(bar, f"{approach} batch {j + 1}/{num_batches}: "
                           f"mean score {np.mean(np.asarray(new['score'])):.1f}")
 
 

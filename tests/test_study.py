@@ -133,6 +133,11 @@ def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_mountai
         (["--preset", "smoke", "--dyna.phase-steps", "250"], "must divide"),
         (["--preset", "smoke", "--dyna.max-rollout-length", "65"], "[0, 64]"),
         (["--preset", "smoke", "--meta-episodes", "3"], "multiple of meta.batch-size"),
+        (["--preset", "smoke", "--num-processes", "2", "--process-id", "2"],
+         "process-id < num-processes"),
+        (["--preset", "smoke", "--num-processes", "2"], "needs --coordinator-address"),
+        (["--preset", "smoke", "--num-processes", "4", "--process-id", "1",
+          "--coordinator-address", "localhost:1"], "multiple of num-processes"),
     ],
 )
 def test_bad_input_errors_and_writes_nothing(run_env, tmp_path, args, message):

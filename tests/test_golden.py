@@ -1,0 +1,76 @@
+"""Golden run: a small fixed-seed Dyna-DQN batch must keep producing the recorded numbers.
+
+Guards optimisations (issue 5): a change to the inner loop that is meant to be a pure
+speed-up must leave these results unchanged. Tolerance: integer statistics exactly,
+floats to a relative 1e-5 (documented in docs/protocol.md), since a re-ordered float
+reduction in a changed kernel may move the last bits without changing the algorithm.
+A change that alters results on purpose regenerates the file, and says so in its commit:
+
+    PYTHONPATH=. python tests/test_golden.py      # rewrites tests/data/golden_run.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from helpers import tiny_config  # noqa: E402
+
+from rlmeta.dyna import make_dyna  # noqa: E402
+from rlmeta.envs import make  # noqa: E402
+
+GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden_run.json")
+# MountainCar paper-train, 3 phases of 200 steps, 3 seeds; decisions K = 0, 4, 16 (so
+# phases 2 and 3 plan with K = 0 and 4, and the final planning uses 16).
+SEEDS = (0, 1, 2)
+ROLLOUT_LENGTHS = (0, 4, 16)
+
+
+def _checksums(tree) -> list[float]:
+    """(sum, sum of squares) over every leaf, per run: sensitive to any changed value."""
+    leaves = [x.reshape(x.shape[0], -1).astype(jnp.float64 if jax.config.x64_enabled
+                                               else jnp.float32)
+              for x in jax.tree.leaves(tree)]
+    flat = jnp.concatenate(leaves, axis=1)
+    return np.stack([flat.sum(1), (flat ** 2).sum(1)], axis=1).tolist()
+
+
+def golden_run() -> dict:
+    """Run the golden batch; return every recorded number (JSON-ready)."""
+    env, params = make("mountaincar", "paper-train")
+    dyna = make_dyna(env, tiny_config())
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
+    run = jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))
+    state, stats, score = run(keys, params, jnp.asarray(ROLLOUT_LENGTHS, jnp.int32))
+    record = {f: np.asarray(getattr(stats, f)).tolist() for f in stats.__dataclass_fields__}
+    record["score"] = np.asarray(score).tolist()
+    record["q_params"] = _checksums(state.agent.params)
+    record["model_params"] = _checksums(state.model)
+    record["real_buffer"] = _checksums(state.real)
+    return record
+
+
+def test_golden_run_unchanged():
+    with open(GOLDEN) as f:
+        expected = json.load(f)
+    got = golden_run()
+    assert set(got) == set(expected)
+    for name, want in expected.items():
+        want, have = np.asarray(want), np.asarray(got[name])
+        if want.dtype.kind in "iub":
+            np.testing.assert_array_equal(have, want, err_msg=name)
+        else:
+            np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+if __name__ == "__main__":
+    os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
+    with open(GOLDEN, "w") as f:
+        json.dump(golden_run(), f, indent=1)
+    print(f"wrote {GOLDEN}")
