@@ -137,8 +137,12 @@ def write_all(config, out: str, results: dict, train_records) -> None:
                 w.writerow([a, i, p + 1, int(ks[i, p])] + [c[i, p].item() for c in cols])
     atomic_write_text(os.path.join(out, "phases.csv"), rows.getvalue())
     pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out)
+    d = config.dyna
     md = (f"# {config.env}: {config.preset} preset\n\nFinal greedy evaluation on "
-          f"`paper-test` (mean ± SE over runs; 100 episodes each).\n\n{table}\n"
+          f"`paper-test` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "
+          f"{d.total_steps} real steps, {config.meta_episodes} meta-training episodes. The "
+          f"paper's row is its full protocol (N = 150k / 120k steps, 2000 "
+          f"meta-episodes).\n\n{table}\n"
           + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
     atomic_write_text(os.path.join(out, "results.md"), md)
     print(table)

@@ -48,7 +48,7 @@ class StudyConfig:
     env: Literal["mountaincar", "acrobot"] = "acrobot"
     """Environment (trained on its paper-train preset, scored on paper-test)."""
     preset: Literal["paper", "small", "smoke"] = "paper"
-    """Defaults: paper (full protocol), small (~15 min on 2 cores), smoke (~1 min)."""
+    """Defaults: paper (full protocol), small (~20-25 min on 2 cores), smoke (~1-2 min)."""
     out: str | None = None
     """Results directory (default: runs/<env>-<preset>)."""
     stage: Literal["all", "train", "evaluate", "report"] = "all"
