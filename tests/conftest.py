@@ -6,6 +6,25 @@ Arrays not explicitly sharded live on device 0, so single-device tests are unaff
 
 import os
 
+import pytest
+
+_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=4".strip()
+
+
+@pytest.fixture(scope="session")
+def run_env(tmp_path_factory):
+    """Subprocess env sharing one persistent compilation cache across the runs."""
+    env = dict(os.environ)
+    env.update(
+        JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax-cache")),
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+        PYTHONPATH=_REPO + os.pathsep + env.get("PYTHONPATH", ""),
+        # The CLI splits batches over one CPU device per core; fix it at 2 (CI has 2).
+        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    )
+    return env

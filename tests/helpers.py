@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import csv
+import json
+import os
+import subprocess
+import sys
+
 from rlmeta.dyna import DynaConfig
 from rlmeta.model import ModelConfig
 
@@ -14,3 +20,40 @@ def tiny_config(**overrides) -> DynaConfig:
         model=ModelConfig(max_epochs=3),
     )
     return DynaConfig(**{**base, **overrides})
+
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def cli(args, env, **kw):
+    """Run ``python -m experiments.run args`` in the repo root; the CompletedProcess."""
+    return subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, **kw)
+
+
+def check_outputs(out, env_name):
+    """Every output file of a smoke study exists and parses, with the expected sizes."""
+    from experiments import checkpoint
+
+    with open(os.path.join(out, "config.json")) as f:
+        config = json.load(f)
+    assert config["study"]["env"] == env_name and config["versions"]["jax"]
+    assert "git_commit" in config
+    with open(os.path.join(out, "results.json")) as f:
+        results = json.load(f)
+    assert set(results["summary"]) == {"K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META"}
+    for approach, runs in results["runs"].items():
+        assert len(runs["score"]) == 2
+        assert len(runs["stats.eval_return"][0]) == 3  # one learning-curve point per phase
+    assert len(results["meta_training"]["score"]) == 4
+    with open(os.path.join(out, "runs.csv")) as f:
+        assert len(list(csv.DictReader(f))) == 7 * 2
+    with open(os.path.join(out, "phases.csv")) as f:
+        assert len(list(csv.DictReader(f))) == 7 * 2 * 3
+    md = open(os.path.join(out, "results.md")).read()
+    assert "| paper (n = 100) |" in md and "META" in md
+    for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png"]:
+        with open(os.path.join(out, "figures", png), "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    for ckpt in ["train/checkpoint.msgpack", "evaluate/checkpoint.msgpack"]:
+        checkpoint.load(os.path.join(out, ckpt))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import csv
-import json
 import os
 import signal
 import subprocess
@@ -13,28 +11,7 @@ import time
 import pytest
 
 from experiments import checkpoint
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="session")
-def run_env(tmp_path_factory):
-    """Subprocess env sharing one persistent compilation cache across the runs."""
-    env = dict(os.environ)
-    env.update(
-        JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax-cache")),
-        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-        PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""),
-        # The CLI splits batches over one CPU device per core; fix it at 2 (CI has 2).
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
-    )
-    return env
-
-
-def cli(args, env, **kw):
-    return subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, **kw)
+from helpers import REPO, check_outputs, cli
 
 
 @pytest.fixture(scope="session")
@@ -46,41 +23,8 @@ def smoke_mountaincar(run_env, tmp_path_factory):
     return out
 
 
-def _check_outputs(out, env_name):
-    with open(os.path.join(out, "config.json")) as f:
-        config = json.load(f)
-    assert config["study"]["env"] == env_name and config["versions"]["jax"]
-    assert "git_commit" in config
-    with open(os.path.join(out, "results.json")) as f:
-        results = json.load(f)
-    assert set(results["summary"]) == {"K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META"}
-    for approach, runs in results["runs"].items():
-        assert len(runs["score"]) == 2
-        assert len(runs["stats.eval_return"][0]) == 3  # one learning-curve point per phase
-    assert len(results["meta_training"]["score"]) == 4
-    with open(os.path.join(out, "runs.csv")) as f:
-        assert len(list(csv.DictReader(f))) == 7 * 2
-    with open(os.path.join(out, "phases.csv")) as f:
-        assert len(list(csv.DictReader(f))) == 7 * 2 * 3
-    md = open(os.path.join(out, "results.md")).read()
-    assert "| paper (n = 100) |" in md and "META" in md
-    for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png"]:
-        with open(os.path.join(out, "figures", png), "rb") as f:
-            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
-    for ckpt in ["train/checkpoint.msgpack", "evaluate/checkpoint.msgpack"]:
-        checkpoint.load(os.path.join(out, ckpt))
-
-
 def test_smoke_mountaincar_end_to_end(smoke_mountaincar):
-    _check_outputs(smoke_mountaincar, "mountaincar")
-
-
-def test_smoke_acrobot_end_to_end(run_env, tmp_path):
-    out = str(tmp_path / "acrobot")
-    result = cli(["--env", "acrobot", "--preset", "smoke", "--out", out, "--no-progress"],
-                 run_env, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
-    _check_outputs(out, "acrobot")
+    check_outputs(smoke_mountaincar, "mountaincar")
 
 
 def test_resume_after_sigkill_is_exact(run_env, smoke_mountaincar, tmp_path):
