@@ -87,7 +87,7 @@ def train(config, out):
     meta, start, records = load_train(config, out, trainer)
     if start >= num_batches:
         return
-    play = jax.jit(trainer.play, static_argnums=4)
+    play = jax.jit(trainer.play)  # learn flag traced: evaluation reuses the compilation
     root = jax.random.PRNGKey(config.seed)
     with tqdm(total=config.meta_episodes, initial=start * b, desc="meta-train", unit="ep",
               disable=not (config.progress and is_main_process()), dynamic_ncols=True) as bar:
@@ -137,7 +137,7 @@ def evaluate(config, out):
                         if next_batch * config.meta.batch_size < config.meta_episodes:
                             raise CheckpointError(
                                 "the metareasoner is not trained yet: run --stage train first")
-                        frozen, play = meta, jax.jit(trainer.play, static_argnums=4)
+                        frozen, play = meta, jax.jit(trainer.play)
                     episodes = to_host(play(frozen, keys, params, 0.0, False)[1])
                     new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                            **_stats_dict(episodes.stats)}

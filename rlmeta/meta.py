@@ -122,7 +122,8 @@ class MetaEpisodes:
 
 class MetaTrainer(NamedTuple):
     init: Callable  # (key) -> MetaState
-    play: Callable  # (meta_state, keys [B], env_params, epsilon, learn: bool) -> (meta_state, MetaEpisodes)
+    # (meta_state, keys [B], env_params, epsilon, learn: bool, may be traced) -> (meta_state, MetaEpisodes)
+    play: Callable
     greedy_rollout_lengths: Callable  # (params, features [B, 5]) -> actions
     config: MetaConfig
 
@@ -171,8 +172,11 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         agent, _ = jax.lax.scan(update, agent, keys)
         return agent, buf
 
-    def play(meta: MetaState, run_keys, env_params, epsilon, learn_flag: bool = True):
+    def play(meta: MetaState, run_keys, env_params, epsilon, learn_flag=True):
         """Play B = ``len(run_keys)`` meta-episodes; learn from them if ``learn_flag``.
+
+        ``learn_flag`` may be a traced bool: training and the frozen evaluation of the
+        metareasoner then share one compiled program (a ``lax.cond`` skips the learning).
 
         ``env_params`` is one params object (shared) — every run trains on it.
         """
@@ -207,9 +211,9 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
             next_obs = feats(new_stats, k_next)
             transitions = Transition(obs, actions, reward * reward_scale, next_obs,
                                      jnp.full((b,), last, jnp.float32))
-            agent, buf = meta.agent, meta.replay
-            if learn_flag:
-                agent, buf = learn(agent, buf, transitions, learn_key)
+            agent, buf = jax.lax.cond(
+                learn_flag, lambda a, r: learn(a, r, transitions, learn_key),
+                lambda a, r: (a, r), meta.agent, meta.replay)
             meta = meta.replace(agent=agent, replay=buf, key=key)
             out = (k_next, actions, reward, score, stats)
             return (meta, states, new_stats, k_next, next_obs), out
@@ -218,12 +222,12 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
             decide, (meta, states, stats, k, obs), jnp.arange(num_decisions)
         )
         episodes = meta.episodes + b
-        if learn_flag:
-            # Copy the target whenever the count crosses a multiple of target_copy_episodes.
-            copy = episodes // config.target_copy_episodes > meta.episodes // config.target_copy_episodes
-            agent = meta.agent
-            meta = meta.replace(agent=agent.replace(target_params=jax.tree.map(
-                lambda p, t: jnp.where(copy, p, t), agent.params, agent.target_params)))
+        # Copy the target whenever the count crosses a multiple of target_copy_episodes.
+        period = config.target_copy_episodes
+        copy = jnp.logical_and(learn_flag, episodes // period > meta.episodes // period)
+        agent = meta.agent
+        meta = meta.replace(agent=agent.replace(target_params=jax.tree.map(
+            lambda p, t: jnp.where(copy, p, t), agent.params, agent.target_params)))
         meta = meta.replace(episodes=episodes)
         swap = lambda x: jnp.swapaxes(x, 0, 1)
         result = MetaEpisodes(

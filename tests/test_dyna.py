@@ -127,20 +127,7 @@ def test_vmap_invariance_and_determinism(batched_runs):
     chex.assert_trees_all_equal(again[0].agent.params, solo(keys[2], ks[2])[0].agent.params)
 
 
-def test_different_seeds_are_different_runs(mountaincar):
-    """Unlike purejaxrl's DQN (which overwrites the seed), our seeds are independent."""
-    env, params = mountaincar
-    dyna = make_dyna(env, tiny_config())
-    keys = jax.random.split(jax.random.PRNGKey(7), 3)
-    state, stats, score = jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))(
-        keys, params, jnp.zeros((3,), jnp.int32)
-    )
-    w = np.asarray(state.agent.params["params"]["Dense_0"]["kernel"])
-    assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])
-    starts = np.asarray(state.real.data[:, 0, 0])  # first real observation of each run
-    assert len(set(starts.tolist())) == 3
-    losses = np.asarray(stats.model_validation_loss)
-    assert len(set(losses[:, -1].tolist())) == 3
+# test_different_seeds_are_different_runs lives in test_golden.py (it reuses that batch).
 
 
 @pytest.mark.parametrize("name", ["mountaincar", "acrobot"])

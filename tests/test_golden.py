@@ -1,4 +1,5 @@
-"""Golden run: a small fixed-seed Dyna-DQN batch must keep producing the recorded numbers.
+"""Golden run: a small fixed-seed Dyna-DQN batch must keep producing the recorded numbers
+(and, from the same batch, different seeds give different runs).
 
 Guards optimisations (issue 5): a change to the inner loop that is meant to be a pure
 speed-up must leave these results unchanged. Tolerance: integer statistics exactly,
@@ -18,6 +19,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 from helpers import tiny_config  # noqa: E402
@@ -41,13 +43,17 @@ def _checksums(tree) -> list[float]:
     return np.stack([flat.sum(1), (flat ** 2).sum(1)], axis=1).tolist()
 
 
-def golden_run() -> dict:
-    """Run the golden batch; return every recorded number (JSON-ready)."""
+def golden_batch():
+    """Run the golden batch: ``(final states, PhaseStats [3, phases], scores)``."""
     env, params = make("mountaincar", "paper-train")
     dyna = make_dyna(env, tiny_config())
     keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
     run = jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))
-    state, stats, score = run(keys, params, jnp.asarray(ROLLOUT_LENGTHS, jnp.int32))
+    return run(keys, params, jnp.asarray(ROLLOUT_LENGTHS, jnp.int32))
+
+
+def golden_record(state, stats, score) -> dict:
+    """Every recorded number of a golden batch (JSON-ready)."""
     record = {f: np.asarray(getattr(stats, f)).tolist() for f in stats.__dataclass_fields__}
     record["score"] = np.asarray(score).tolist()
     record["q_params"] = _checksums(state.agent.params)
@@ -56,10 +62,15 @@ def golden_run() -> dict:
     return record
 
 
-def test_golden_run_unchanged():
+@pytest.fixture(scope="module")
+def batch():
+    return golden_batch()
+
+
+def test_golden_run_unchanged(batch):
     with open(GOLDEN) as f:
         expected = json.load(f)
-    got = golden_run()
+    got = golden_record(*batch)
     assert set(got) == set(expected)
     for name, want in expected.items():
         want, have = np.asarray(want), np.asarray(got[name])
@@ -69,8 +80,20 @@ def test_golden_run_unchanged():
             np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-6, err_msg=name)
 
 
+def test_different_seeds_are_different_runs(batch):
+    """Unlike purejaxrl's DQN (which overwrites the seed), our seeds are independent:
+    different networks, start states and models in one vmapped batch."""
+    state, stats, _ = batch
+    w = np.asarray(state.agent.params["params"]["Dense_0"]["kernel"])
+    assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])
+    starts = np.asarray(state.real.data[:, 0, 0])  # first real observation of each run
+    assert len(set(starts.tolist())) == 3
+    losses = np.asarray(stats.model_validation_loss)
+    assert len(set(losses[:, -1].tolist())) == 3
+
+
 if __name__ == "__main__":
     os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
     with open(GOLDEN, "w") as f:
-        json.dump(golden_run(), f, indent=1)
+        json.dump(golden_record(*golden_batch()), f, indent=1)
     print(f"wrote {GOLDEN}")

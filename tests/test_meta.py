@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,18 +54,32 @@ def one_batch():
                                 params.max_steps_in_episode)
     meta = trainer.init(jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    new_meta, episodes = jax.jit(trainer.play, static_argnums=4)(meta, keys, params, 0.5, True)
-    return trainer, meta, new_meta, episodes
+    play = jax.jit(trainer.play)
+    new_meta, episodes = play(meta, keys, params, 0.5, True)
+    return trainer, meta, new_meta, episodes, play, keys, params
+
+
+def test_frozen_play_does_not_learn(one_batch):
+    """learn_flag False (traced: the same compiled program) leaves the agent and replay
+    untouched and only counts episodes; greedy play is deterministic."""
+    _, _, trained, _, play, keys, params = one_batch
+    frozen, ep = play(trained, keys, params, 0.0, False)
+    chex.assert_trees_all_equal(frozen.agent, trained.agent)
+    chex.assert_trees_all_equal(frozen.replay, trained.replay)
+    assert int(frozen.episodes) == int(trained.episodes) + 3
+    _, again = play(trained, keys, params, 0.0, False)
+    np.testing.assert_array_equal(ep.score, again.score)
+    assert play._cache_size() == 1  # one compilation serves learning and frozen play
 
 
 def test_meta_return_telescopes(one_batch):
     """Sum of meta-rewards = final score - J_1, for every meta-episode."""
-    _, _, _, ep = one_batch
+    ep = one_batch[3]
     np.testing.assert_allclose(ep.rewards.sum(1), ep.score - ep.stats.mean_return[:, 0], atol=1e-4)
 
 
 def test_meta_batch_bookkeeping(one_batch):
-    trainer, meta, new_meta, ep = one_batch
+    trainer, meta, new_meta, ep = one_batch[:4]
     d = 3  # decisions
     assert int(new_meta.episodes) == 3
     assert int(new_meta.replay.size) == 3 * d

@@ -1,4 +1,4 @@
-"""`python -m experiments.run`: smoke end to end, exact resume after SIGKILL, bad input."""
+"""`python -m experiments.run` (the study CLI): smoke end to end, exact resume after SIGKILL, bad input."""
 
 from __future__ import annotations
 

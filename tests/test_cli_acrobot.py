@@ -1,5 +1,5 @@
 """The acrobot smoke study end to end through the CLI (its own file, so that under
-pytest-xdist's per-file scheduling it runs beside tests/test_study.py)."""
+pytest-xdist's per-file scheduling it runs beside tests/test_cli.py)."""
 
 from __future__ import annotations
 
