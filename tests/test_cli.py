@@ -1,4 +1,5 @@
-"""`python -m experiments.run` (the study CLI): smoke end to end, exact resume after SIGKILL, bad input."""
+"""`python -m experiments.run` (the study CLI): smoke end to end, exact resume after
+SIGKILL, corrupted checkpoints, bad input."""
 
 from __future__ import annotations
 
