@@ -102,11 +102,12 @@ def train(config, out):
                    **_stats_dict(episodes.stats)}
             records = _append(records, new)
             _save(os.path.join(out, TRAIN_CKPT),
-                            {"meta": meta, "next_batch": j + 1, "records": records})
+                  {"meta": meta, "next_batch": j + 1, "records": records})
             bar.update(b)
-            _write(bar, f"meta-batch {j + 1}/{num_batches}: score {np.mean(episodes.score):.1f}, "
-                      f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
-                      f"{time.time() - t0:.0f}s")
+            _write(bar, f"meta-batch {j + 1}/{num_batches}: "
+                        f"score {np.mean(episodes.score):.1f}, "
+                        f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
+                        f"{time.time() - t0:.0f}s")
 
 
 def _heuristic_runner(dyna, mesh):
@@ -152,7 +153,7 @@ def evaluate(config, out):
                 _save(path, {"results": done})
                 bar.update(b)
                 _write(bar, f"{approach} batch {j + 1}/{num_batches}: "
-                          f"mean score {np.mean(np.asarray(new['score'])):.1f}")
+                            f"mean score {np.mean(np.asarray(new['score'])):.1f}")
 
 
 def report(config, out):
