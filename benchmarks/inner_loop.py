@@ -258,10 +258,11 @@ def estimate_flops(flops: dict, dqn_updates: float, model_updates: float) -> flo
 class Setup:
     """The compiled functions of one (env, config, B)."""
 
-    def __init__(self, env_name: str, preset: str, config: DynaConfig, batch: int, seed: int):
+    def __init__(self, env_name: str, preset: str, config: DynaConfig, batch: int, seed: int,
+                 compact_model_vmap: bool = True):
         self.env_name, self.config, self.batch = env_name, config, batch
         self.env, self.params = make(env_name, preset)
-        self.dyna = make_dyna(self.env, config)
+        self.dyna = make_dyna(self.env, config, compact_model_vmap=compact_model_vmap)
         keys = jax.random.split(jax.random.PRNGKey(seed), batch)
         self.mesh = batch_mesh(batch)  # the largest device count dividing B
         init = jax.jit(shard_runs(self.dyna.init, (0, None), self.mesh))
@@ -517,6 +518,10 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--devices", type=int, default=None,
                     help="XLA CPU devices to split each batch over (default: one per core)")
+    ap.add_argument("--plain-model-vmap", action="store_true",
+                    help="train the models with a plain vmap (every run steps until the "
+                         "batch's slowest stops) instead of the compacting batching rule: "
+                         "the before of that optimisation")
     ap.add_argument("--quick", action="store_true",
                     help="tiny smoke run: B 1 and 4, N=2000, P=500, 3 model epochs, 1 timed "
                          "phase, breakdown at B=4, capacities 1000 4000 (with "
@@ -554,7 +559,8 @@ def main(argv=None) -> dict:
         for b in sorted(batches):
             print(f"[{env_name} B={b}] N={config.total_steps} P={config.phase_steps}",
                   flush=True)
-            setup = Setup(env_name, args.preset, config, b, args.seed)
+            setup = Setup(env_name, args.preset, config, b, args.seed,
+                          compact_model_vmap=not args.plain_model_vmap)
             print(f"  compile {setup.compile_s:.1f}s, state {setup.state_bytes / 2**20:.0f} MiB",
                   flush=True)
             timed_phases = args.phases if (not args.no_main and b in args.batch_sizes) else 0

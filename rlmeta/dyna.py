@@ -190,11 +190,18 @@ def _empty_log(config: DynaConfig, obs_size: int, initial_obs) -> EpisodeLog:
     )
 
 
-def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
-    """Build the pure functions of a Dyna-DQN run of ``env`` under ``config``."""
+def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool = True) -> Dyna:
+    """Build the pure functions of a Dyna-DQN run of ``env`` under ``config``.
+
+    ``compact_model_vmap``: under `jax.vmap`, train each phase's models with the batching
+    rule that runs an epoch only on the runs still training (`rlmeta.model.make_model`);
+    False steps every run until the batch's slowest stops (the plain vmap). A speed
+    switch: per run the arithmetic is the same, though batched kernels may round
+    differently (see `rlmeta.model.make_model`).
+    """
     obs_size, num_actions = env.observation_size, env.num_actions
     dqn = make_dqn(config.dqn, obs_size, num_actions)
-    model = make_model(config.model, obs_size, num_actions)
+    model = make_model(config.model, obs_size, num_actions, compact_vmap=compact_model_vmap)
     P = config.phase_steps
     max_k = config.max_rollout_length
 

@@ -113,6 +113,27 @@ class TrainInfo:
     initial_validation_loss: jax.Array  # of the warm-started model on the new data
 
 
+class _TrainContext(NamedTuple):
+    """Per-run read-only data of one training (all leaves get a leading [B] when batched)."""
+
+    data: jax.Array  # [capacity, row] the packed buffer
+    num_train: jax.Array  # int32 training transitions
+    num_val: jax.Array  # int32 validation transitions
+    normalizer: Normalizer
+    order: jax.Array  # [train_capacity] int32 random order of the training ordinals
+
+
+class _TrainCarry(NamedTuple):
+    """The epoch loop's state of one run."""
+
+    params: chex.ArrayTree
+    opt_state: chex.ArrayTree
+    best: jax.Array  # validation loss of the kept model
+    epochs: jax.Array  # int32 epochs kept
+    stopped: jax.Array  # bool: the last epoch raised the validation loss
+    key: jax.Array
+
+
 class Model(NamedTuple):
     """The pure functions of the dynamics model (see `make_model`)."""
 
@@ -122,8 +143,18 @@ class Model(NamedTuple):
     train: Callable  # (state, buffer BufferState, key) -> (state, TrainInfo)
 
 
-def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
-    """Build the model's pure functions for ``obs_size`` observations, ``num_actions``."""
+def make_model(config: ModelConfig, obs_size: int, num_actions: int,
+               compact_vmap: bool = True, compact_lanes: int = 4) -> Model:
+    """Build the model's pure functions for ``obs_size`` observations, ``num_actions``.
+
+    ``train(state, buf, key)`` works on one run. Under `jax.vmap` with ``compact_vmap``
+    (the default) it uses a batching rule (`jax.custom_batching.custom_vmap`) that runs
+    each epoch only on the runs still training, ``compact_lanes`` runs at a time; the
+    results are the same as a plain ``vmap`` (``compact_vmap=False``), which steps every
+    run until the slowest stops. Under nested vmaps only the innermost uses the rule.
+    """
+    if compact_lanes < 1:
+        raise ValueError(f"compact_lanes must be >= 1, got {compact_lanes}")
     nets = {
         "delta": MLP(config.delta_hidden, obs_size, layer_norm=True),
         "terminal": MLP(config.terminal_hidden, 1, layer_norm=True),
@@ -182,8 +213,10 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         delta_mean, delta_std = moments(rows.next_obs - rows.obs)
         return Normalizer(obs_mean, obs_std, delta_mean, delta_std)
 
-    def train(state: ModelState, buf: replay.BufferState, key):
-        """Train on all of ``buf`` with early stopping; returns ``(state, TrainInfo)``."""
+    # ---- training, split into per-run pieces so that a batched rule can reuse them ----
+
+    def _start(state: ModelState, buf: replay.BufferState, key):
+        """Per-run setup of a training: (context, loop carry, initial validation loss)."""
         capacity = buf.data.shape[0]
         if capacity > _AFFINE_LIMIT:
             raise ValueError(f"buffer capacity {capacity} exceeds {_AFFINE_LIMIT}")
@@ -191,72 +224,131 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         train_capacity = capacity - capacity // VALIDATION_EVERY
         num_val = buf.size // VALIDATION_EVERY
         num_train = buf.size - num_val
-        normalizer = _normalizer(buf)
-        batch_size = config.batch_size
-        chunk = config.validation_chunk
-
-        def train_index(ordinal):  # k-th training transition -> buffer row
-            per = VALIDATION_EVERY - 1
-            return (ordinal // per) * VALIDATION_EVERY + ordinal % per
-
-        def validation_loss(params):
-            def body(c, total):
-                j = c * chunk + jnp.arange(chunk)
-                rows = jnp.take(buf.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
-                                mode="clip")
-                losses = per_sample_loss(params, normalizer, replay.unpack(rows, obs_size))
-                return total + jnp.sum(jnp.where(j < num_val, losses, 0.0))
-
-            num_chunks = (num_val + chunk - 1) // chunk
-            total = jax.lax.fori_loop(0, num_chunks, body, jnp.zeros((), jnp.float32))
-            return total / jnp.maximum(num_val, 1).astype(jnp.float32)
-
         # One random permutation of the training ordinals per training ...
         key, perm_key = jax.random.split(key)
         scores = jax.random.uniform(perm_key, (train_capacity,))
         scores = jnp.where(jnp.arange(train_capacity) < num_train, scores, 2.0)
         order = jnp.argsort(scores)  # first num_train entries: a random permutation
+        context = _TrainContext(buf.data, num_train, num_val, _normalizer(buf), order)
+        initial_loss = _validation_loss(context, state.params)
+        carry = _TrainCarry(state.params, state.opt_state, initial_loss,
+                            jnp.zeros((), jnp.int32), jnp.zeros((), bool), key)
+        return context, carry, initial_loss
 
-        def epoch(params, opt_state, key):
-            def step(b, carry):
-                params, opt_state = carry
-                pos = (b * batch_size + jnp.arange(batch_size)) % jnp.maximum(num_train, 1)
-                # ... re-shuffled each epoch by a random affine bijection of positions.
-                pos = _affine_permute(pos, key, num_train)
-                rows = jnp.take(buf.data, train_index(order[pos]), axis=0)
-                grads = jax.grad(loss)(params, normalizer, replay.unpack(rows, obs_size))
-                updates, opt_state = optimizer.update(grads, opt_state, params)
-                return optax.apply_updates(params, updates), opt_state
+    def _validation_loss(context: _TrainContext, params):
+        chunk = config.validation_chunk
 
-            num_batches = (num_train + batch_size - 1) // batch_size
-            return jax.lax.fori_loop(0, num_batches, step, (params, opt_state))
+        def body(c, total):
+            j = c * chunk + jnp.arange(chunk)
+            rows = jnp.take(context.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
+                            mode="clip")
+            losses = per_sample_loss(params, context.normalizer, replay.unpack(rows, obs_size))
+            return total + jnp.sum(jnp.where(j < context.num_val, losses, 0.0))
 
-        initial_loss = validation_loss(state.params)
+        num_chunks = (context.num_val + chunk - 1) // chunk
+        total = jax.lax.fori_loop(0, num_chunks, body, jnp.zeros((), jnp.float32))
+        return total / jnp.maximum(context.num_val, 1).astype(jnp.float32)
 
-        def cond(carry):
-            _, _, _, epochs, stopped, _ = carry
-            return jnp.logical_and(~stopped, epochs < config.max_epochs)
+    def _training(carry: _TrainCarry):
+        return jnp.logical_and(~carry.stopped, carry.epochs < config.max_epochs)
 
-        def body(carry):
-            params, opt_state, best, epochs, _, key = carry
-            key, sub = jax.random.split(key)
-            new_params, new_opt = epoch(params, opt_state, sub)
-            val = validation_loss(new_params)
-            rose = val > best
-            keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(rose, o, n), new, old)
-            return (
-                keep(new_params, params),
-                keep(new_opt, opt_state),
-                jnp.where(rose, best, val),
-                epochs + jnp.where(rose, 0, 1),
-                rose,
-                key,
-            )
+    def _epoch(context: _TrainContext, carry: _TrainCarry) -> _TrainCarry:
+        """One epoch and its validation pass; keeps the previous model if the loss rose."""
+        batch_size = config.batch_size
+        num_train = context.num_train
+        key, epoch_key = jax.random.split(carry.key)
 
-        carry = (state.params, state.opt_state, initial_loss, jnp.zeros((), jnp.int32),
-                 jnp.zeros((), bool), key)
-        params, opt_state, best, epochs, _, _ = jax.lax.while_loop(cond, body, carry)
-        info = TrainInfo(epochs=epochs, validation_loss=best, initial_validation_loss=initial_loss)
-        return ModelState(params, opt_state, normalizer), info
+        def train_index(ordinal):  # k-th training transition -> buffer row
+            per = VALIDATION_EVERY - 1
+            return (ordinal // per) * VALIDATION_EVERY + ordinal % per
+
+        def step(b, params_opt):
+            params, opt_state = params_opt
+            pos = (b * batch_size + jnp.arange(batch_size)) % jnp.maximum(num_train, 1)
+            # ... re-shuffled each epoch by a random affine bijection of positions.
+            pos = _affine_permute(pos, epoch_key, num_train)
+            rows = jnp.take(context.data, train_index(context.order[pos]), axis=0)
+            grads = jax.grad(loss)(params, context.normalizer, replay.unpack(rows, obs_size))
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), opt_state
+
+        num_batches = (num_train + batch_size - 1) // batch_size
+        new_params, new_opt = jax.lax.fori_loop(
+            0, num_batches, step, (carry.params, carry.opt_state)
+        )
+        val = _validation_loss(context, new_params)
+        rose = val > carry.best
+        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(rose, o, n), new, old)
+        return _TrainCarry(
+            keep(new_params, carry.params),
+            keep(new_opt, carry.opt_state),
+            jnp.where(rose, carry.best, val),
+            carry.epochs + jnp.where(rose, 0, 1),
+            rose,
+            key,
+        )
+
+    def _finish(context: _TrainContext, carry: _TrainCarry, initial_loss):
+        info = TrainInfo(epochs=carry.epochs, validation_loss=carry.best,
+                         initial_validation_loss=initial_loss)
+        return ModelState(carry.params, carry.opt_state, context.normalizer), info
+
+    def train_one(state: ModelState, buf: replay.BufferState, key):
+        context, carry, initial_loss = _start(state, buf, key)
+        carry = jax.lax.while_loop(_training, lambda c: _epoch(context, c), carry)
+        return _finish(context, carry, initial_loss)
+
+    def train_batched(axis_size: int, in_batched, state, buf, key):
+        """The vmap rule of `train`: each epoch runs on the runs still training only.
+
+        A plain vmap of `train_one` turns its while_loop into one loop that steps every
+        run until the slowest stops (the stopped ones masked): the batch pays for
+        ``B * max(epochs)`` epochs. Here each epoch gathers the runs still training,
+        ``lanes`` at a time, runs the epoch on them and scatters the results back, so
+        the cost follows the number of runs still training. On CPU a vmapped epoch costs
+        about the same per run at 2-4 lanes as at 16 (benchmarks/README.md), so small
+        chunks lose nothing; one compiled epoch serves every chunk. Per run the
+        arithmetic is `train_one`'s.
+        """
+        args = jax.tree.map(
+            lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
+            tuple(in_batched), (state, buf, key),
+        )
+        context, carry, initial_loss = jax.vmap(_start)(*args)
+        lanes = min(compact_lanes, axis_size)
+        num_slots = -(-axis_size // lanes) * lanes
+        vmapped_epoch = jax.vmap(_epoch)
+
+        def chunk(c, carry_active_order):
+            carry, active, order = carry_active_order
+            idx = jax.lax.dynamic_slice_in_dim(order, c * lanes, lanes)  # [lanes] run ids
+            ok = jnp.logical_and(idx < axis_size, active[jnp.minimum(idx, axis_size - 1)])
+            src = jnp.minimum(idx, axis_size - 1)
+            take = lambda tree: jax.tree.map(lambda x: x[src], tree)
+            new = vmapped_epoch(take(context), take(carry))
+            dst = jnp.where(ok, idx, axis_size)  # out of range: dropped
+            carry = jax.tree.map(lambda x, y: x.at[dst].set(y, mode="drop"), carry, new)
+            return carry, active, order
+
+        def epoch_of_active(carry):
+            active = jax.vmap(_training)(carry)
+            # Runs still training first (stable order); padding slots hold `axis_size`.
+            order = jnp.argsort(~active, stable=True).astype(jnp.int32)
+            order = jnp.concatenate(
+                [order, jnp.full((num_slots - axis_size,), axis_size, jnp.int32)])
+            num_chunks = (jnp.sum(active) + lanes - 1) // lanes
+            carry, _, _ = jax.lax.fori_loop(0, num_chunks, chunk, (carry, active, order))
+            return carry
+
+        carry = jax.lax.while_loop(lambda c: jnp.any(jax.vmap(_training)(c)),
+                                   epoch_of_active, carry)
+        out = jax.vmap(_finish)(context, carry, initial_loss)
+        return out, jax.tree.map(lambda _: True, out)
+
+    if compact_vmap:
+        train = jax.custom_batching.custom_vmap(train_one)
+        train.def_vmap(train_batched)
+    else:
+        train = train_one
 
     return Model(init=init, predict=predict, loss=loss, train=train)

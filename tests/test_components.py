@@ -142,10 +142,14 @@ def test_model_learns_linear_dynamics_and_early_stops():
     assert float(accuracy) > 0.95
 
 
-def test_model_early_stopping_is_per_run_under_vmap():
-    """Runs of one vmapped training stop at their own epochs and equal solo training."""
+@pytest.mark.parametrize("compact", [dict(compact_vmap=False), dict(compact_lanes=2)],
+                         ids=["plain-vmap", "compact-2-lanes"])
+def test_model_early_stopping_is_per_run_under_vmap(compact):
+    """Runs of one vmapped training stop at their own epochs and equal solo training,
+    with the plain vmap and with the compacting batching rule (3 runs in chunks of 2
+    lanes, so runs change lanes as they stop)."""
     config = ModelConfig(max_epochs=100)
-    model = make_model(config, 2, 3)
+    model = make_model(config, 2, 3, **compact)
     bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 1000, noise=0.1 * (i + 1))[0]
             for i in range(3)]
     buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
@@ -161,6 +165,26 @@ def test_model_early_stopping_is_per_run_under_vmap():
         chex.assert_trees_all_close(
             jax.tree.map(lambda x: x[i], batched.params), alone.params, atol=1e-6
         )
+
+
+def test_model_compact_rule_broadcasts_unbatched_arguments():
+    """The batching rule accepts unbatched arguments (one start model and key for every
+    buffer) and gives what the plain vmap gives."""
+    bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 600, noise=0.1 * (i + 1))[0]
+            for i in range(3)]
+    buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
+    results = []
+    for kwargs in (dict(compact_vmap=False), dict(compact_lanes=2)):
+        model = make_model(ModelConfig(max_epochs=20), 2, 3, **kwargs)
+        state = model.init(jax.random.PRNGKey(1))
+        train = jax.jit(jax.vmap(model.train, in_axes=(None, 0, None)))
+        results.append(train(state, buf, jax.random.PRNGKey(2)))
+    (plain, plain_info), (compact, compact_info) = results
+    np.testing.assert_array_equal(plain_info.epochs, compact_info.epochs)
+    assert np.asarray(plain_info.epochs).shape == (3,)
+    chex.assert_trees_all_close(plain.params, compact.params, atol=1e-6)
+    with pytest.raises(ValueError, match="compact_lanes"):
+        make_model(ModelConfig(), 2, 3, compact_lanes=0)
 
 
 def test_schedules_hand_checked():
