@@ -262,6 +262,7 @@ class Setup:
                  compact_model_vmap: bool = True):
         self.env_name, self.config, self.batch = env_name, config, batch
         self.env, self.params = make(env_name, preset)
+        self.compact_model_vmap = compact_model_vmap
         self.dyna = make_dyna(self.env, config, compact_model_vmap=compact_model_vmap)
         keys = jax.random.split(jax.random.PRNGKey(seed), batch)
         self.mesh = batch_mesh(batch)  # the largest device count dividing B
@@ -380,7 +381,11 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
     (kept). The residual, K=0 phase - plan(0) - model.train - evaluate, is acting + real
     updates + model-error statistics (+ the small phase bookkeeping)."""
     dyna, cfg, env = setup.dyna, setup.config, setup.env
-    model = make_model(cfg.model, env.observation_size, env.num_actions)
+    model = make_model(cfg.model, env.observation_size, env.num_actions,
+                       compact_vmap=setup.compact_model_vmap)
+    # The other batching of model training, timed on the same inputs: compact vs plain.
+    other = make_model(cfg.model, env.observation_size, env.num_actions,
+                       compact_vmap=not setup.compact_model_vmap)
     plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None)))
     train = jax.jit(jax.vmap(model.train))
     evaluate = jax.jit(jax.vmap(dyna.evaluate, in_axes=(0, 0, None)), static_argnums=2)
@@ -402,6 +407,10 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
     compile_s["train"], train_c = compile_timed(train, state.model, after.real, train_keys)
     t_train, (_, info) = timed(train_c, state.model, after.real, train_keys)
     epochs = np.asarray(info.epochs)
+    _, other_c = compile_timed(jax.jit(jax.vmap(other.train)), state.model, after.real,
+                               train_keys)
+    t_other, (_, other_info) = timed(other_c, state.model, after.real, train_keys)
+    label = "plain_vmap" if setup.compact_model_vmap else "compact_vmap"
 
     t_eval = 0.0
     if cfg.curve_eval_episodes > 0:
@@ -429,6 +438,9 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
         "model_epochs_kept_in_breakdown": epochs.tolist(),
         "model_epochs_kept_max": int(epochs.max()),
         "epochs_match": bool(np.array_equal(epochs, stats.model_epochs)),
+        "model_train_compact_vmap": setup.compact_model_vmap,
+        f"model_train_{label}_s": t_other,
+        f"model_epochs_kept_{label}": np.asarray(other_info.epochs).tolist(),
         "compile_s": compile_s,
     })
     del after
@@ -685,6 +697,11 @@ def print_tables(results, breakdowns, sweep, device) -> None:
         print(f"  K=0 phase {bd['phase_K0_s']:.2f}s, of which plan(K=0) {bd['plan_K0_s']:.2f}s"
               + ("" if bd["k0_skips_planning"] else
                  "  <- K=0 does NOT skip planning (vmap turned the lax.cond into a select)"))
+        for label in ("plain_vmap", "compact_vmap"):
+            if f"model_train_{label}_s" in bd:
+                print(f"  model_train with the {label.replace('_', ' ')} instead: "
+                      f"{bd[f'model_train_{label}_s']:.2f}s (model_train above: "
+                      f"{bd['seconds']['model_train']:.2f}s)")
     if sweep:
         print("\nCapacity sweep (K=0, fixed P): per-step cost should not grow with C")
         for r in sweep:

@@ -304,11 +304,12 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         A plain vmap of `train_one` turns its while_loop into one loop that steps every
         run until the slowest stops (the stopped ones masked): the batch pays for
         ``B * max(epochs)`` epochs. Here each epoch gathers the runs still training,
-        ``lanes`` at a time, runs the epoch on them and scatters the results back, so
-        the cost follows the number of runs still training. On CPU a vmapped epoch costs
-        about the same per run at 2-4 lanes as at 16 (benchmarks/README.md), so small
-        chunks lose nothing; one compiled epoch serves every chunk. Per run the
-        arithmetic is `train_one`'s.
+        ``compact_lanes`` at a time, runs the epoch on them and scatters the results
+        back, so the cost follows the number of runs still training. On CPU a vmapped
+        epoch cost about the same per run at 4 lanes as at 16 (at D = 40k;
+        benchmarks/README.md), so small chunks lose little, and one compiled epoch serves
+        every chunk. Per run the arithmetic is `train_one`'s (batched kernels may round
+        differently with the number of lanes).
         """
         args = jax.tree.map(
             lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),

@@ -85,11 +85,27 @@ def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_mountai
           "--coordinator-address", "localhost:1"], "multiple of num-processes"),
     ],
 )
-def test_bad_input_errors_and_writes_nothing(run_env, tmp_path, args, message):
+def test_bad_input_errors_and_writes_nothing(tmp_path, capsys, args, message):
+    """In-process `experiments.run.main` (a subprocess per case cost ~5 s of jax import);
+    the real command's exit status is checked once below."""
+    from experiments import run
+
     out = tmp_path / "out"
-    result = cli(["--env", "mountaincar", *args, "--out", str(out)], run_env, timeout=120)
-    assert result.returncode == 2
-    assert message in result.stderr.replace("\n", " ").replace("│", " ") or message in result.stderr
+    try:
+        code = run.main(["--env", "mountaincar", *args, "--out", str(out)])
+    except SystemExit as e:  # tyro's own parse errors exit
+        code = e.code
+    stderr = capsys.readouterr().err
+    assert code == 2
+    assert message in stderr.replace("\n", " ").replace("│", " ") or message in stderr
+    assert not out.exists()
+
+
+def test_bad_input_exit_status_of_the_command(run_env, tmp_path):
+    out = tmp_path / "out"
+    result = cli(["--env", "mountaincar", "--preset", "smoke", "--dyna.phase-steps", "250",
+                  "--out", str(out)], run_env, timeout=120)
+    assert result.returncode == 2 and "must divide" in result.stderr
     assert not out.exists()
 
 
