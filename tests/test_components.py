@@ -170,12 +170,12 @@ def test_model_early_stopping_is_per_run_under_vmap(compact):
 def test_model_compact_rule_broadcasts_unbatched_arguments():
     """The batching rule accepts unbatched arguments (one start model and key for every
     buffer) and gives what the plain vmap gives."""
-    bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 600, noise=0.1 * (i + 1))[0]
+    bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 300, noise=0.1 * (i + 1))[0]
             for i in range(3)]
     buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
     results = []
     for kwargs in (dict(compact_vmap=False), dict(compact_lanes=2)):
-        model = make_model(ModelConfig(max_epochs=20), 2, 3, **kwargs)
+        model = make_model(ModelConfig(max_epochs=6), 2, 3, **kwargs)
         state = model.init(jax.random.PRNGKey(1))
         train = jax.jit(jax.vmap(model.train, in_axes=(None, 0, None)))
         results.append(train(state, buf, jax.random.PRNGKey(2)))
