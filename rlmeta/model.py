@@ -19,6 +19,10 @@ Choices SPEC leaves open (also in docs/protocol.md):
   (sum of the three losses) is higher than the previous epoch's (the first epoch is
   compared with the warm-started model's loss) and keeps the model from before that
   epoch; at most ``max_epochs`` epochs.
+- Under `jax.vmap`, `train` uses its own batching rule (`jax.custom_batching.custom_vmap`):
+  each epoch runs only on the runs still training, 4 lanes at a time, instead of every
+  run stepping until the batch's slowest stops (benchmarks/README.md, "Model training
+  under vmap").
 """
 
 from __future__ import annotations
