@@ -153,9 +153,10 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
 
     ``train(state, buf, key)`` works on one run. Under `jax.vmap` with ``compact_vmap``
     (the default) it uses a batching rule (`jax.custom_batching.custom_vmap`) that runs
-    each epoch only on the runs still training, ``compact_lanes`` runs at a time; the
-    results are the same as a plain ``vmap`` (``compact_vmap=False``), which steps every
-    run until the slowest stops. Under nested vmaps only the innermost uses the rule.
+    each epoch only on the runs still training, ``compact_lanes`` runs at a time. Per run
+    it computes what a plain ``vmap`` (``compact_vmap=False``, which steps every run until
+    the slowest stops) computes, up to the rounding of batched kernels, which differs with
+    the number of runs sharing them. Under nested vmaps only the innermost uses the rule.
     """
     if compact_lanes < 1:
         raise ValueError(f"compact_lanes must be >= 1, got {compact_lanes}")
@@ -324,26 +325,24 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         num_slots = -(-axis_size // lanes) * lanes
         vmapped_epoch = jax.vmap(_epoch)
 
-        def chunk(c, carry_active_order):
-            carry, active, order = carry_active_order
-            idx = jax.lax.dynamic_slice_in_dim(order, c * lanes, lanes)  # [lanes] run ids
-            ok = jnp.logical_and(idx < axis_size, active[jnp.minimum(idx, axis_size - 1)])
-            src = jnp.minimum(idx, axis_size - 1)
-            take = lambda tree: jax.tree.map(lambda x: x[src], tree)
-            new = vmapped_epoch(take(context), take(carry))
-            dst = jnp.where(ok, idx, axis_size)  # out of range: dropped
-            carry = jax.tree.map(lambda x, y: x.at[dst].set(y, mode="drop"), carry, new)
-            return carry, active, order
-
         def epoch_of_active(carry):
             active = jax.vmap(_training)(carry)
             # Runs still training first (stable order); padding slots hold `axis_size`.
             order = jnp.argsort(~active, stable=True).astype(jnp.int32)
             order = jnp.concatenate(
                 [order, jnp.full((num_slots - axis_size,), axis_size, jnp.int32)])
+
+            def chunk(c, carry):
+                idx = jax.lax.dynamic_slice_in_dim(order, c * lanes, lanes)  # [lanes] run ids
+                src = jnp.minimum(idx, axis_size - 1)
+                take = lambda tree: jax.tree.map(lambda x: x[src], tree)
+                new = vmapped_epoch(take(context), take(carry))
+                # Padding slots and stopped runs write out of range: dropped.
+                dst = jnp.where(jnp.logical_and(idx < axis_size, active[src]), idx, axis_size)
+                return jax.tree.map(lambda x, y: x.at[dst].set(y, mode="drop"), carry, new)
+
             num_chunks = (jnp.sum(active) + lanes - 1) // lanes
-            carry, _, _ = jax.lax.fori_loop(0, num_chunks, chunk, (carry, active, order))
-            return carry
+            return jax.lax.fori_loop(0, num_chunks, chunk, carry)
 
         carry = jax.lax.while_loop(lambda c: jnp.any(jax.vmap(_training)(c)),
                                    epoch_of_active, carry)

@@ -8,8 +8,6 @@ import os
 
 import pytest
 
-_REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=4".strip()
@@ -18,12 +16,14 @@ if "xla_force_host_platform_device_count" not in flags:
 @pytest.fixture(scope="session")
 def run_env(tmp_path_factory):
     """Subprocess env sharing one persistent compilation cache across the runs."""
+    from helpers import REPO  # imported here: helpers imports jax, after XLA_FLAGS above
+
     env = dict(os.environ)
     env.update(
         JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax-cache")),
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-        PYTHONPATH=_REPO + os.pathsep + env.get("PYTHONPATH", ""),
+        PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""),
         # The CLI splits batches over one CPU device per core; fix it at 2 (CI has 2).
         XLA_FLAGS="--xla_force_host_platform_device_count=2",
     )
