@@ -99,7 +99,16 @@ def sample_indices(state: BufferState, key: jax.Array, batch_size: int) -> jax.A
 
     An empty buffer yields index 0 (a zero row); callers mask such updates.
     """
-    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    return indices_for_size(key, batch_size, state.size)
+
+
+def indices_for_size(key: jax.Array, batch_size: int, size) -> jax.Array:
+    """`sample_indices` for a buffer holding ``size`` rows, without the buffer.
+
+    For loops whose buffer sizes are known in advance (one add per step): they draw
+    every step's indices in one vmapped call before the loop (the same bits).
+    """
+    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(size, 1))
 
 
 def sample(state: BufferState, key: jax.Array, batch_size: int, obs_size: int) -> Transition:

@@ -71,12 +71,37 @@ def linear_schedule(step, start: float, end: float, begin: float, duration: floa
     return start + frac * (end - start)
 
 
+class ExplorationDraws(NamedTuple):
+    """The random numbers of one epsilon-greedy choice (see `exploration_draws`)."""
+
+    uniform: jax.Array  # [] float in [0, 1): explore where uniform < epsilon
+    random_action: jax.Array  # [] int32 uniform over the actions
+
+
+def exploration_draws(key: jax.Array, num_actions: int) -> ExplorationDraws:
+    """The draws `epsilon_greedy(key, ...)` makes, for acting loops that draw in bulk.
+
+    They depend on the key alone (not on the Q-values or epsilon), so a loop can draw
+    all its steps' at once, vmapped over the step keys, before it starts.
+    """
+    key_explore, key_action = jax.random.split(key)
+    return ExplorationDraws(
+        uniform=jax.random.uniform(key_explore),
+        random_action=jax.random.randint(key_action, (), 0, num_actions),
+    )
+
+
+def epsilon_greedy_from_draws(draws: ExplorationDraws, q_values: jax.Array, epsilon) -> jax.Array:
+    """`epsilon_greedy` given its draws: the same action bit for bit."""
+    explore = draws.uniform < epsilon
+    greedy = jnp.argmax(q_values, axis=-1)
+    return jnp.where(explore, draws.random_action, greedy).astype(jnp.int32)
+
+
 def epsilon_greedy(key: jax.Array, q_values: jax.Array, epsilon) -> jax.Array:
     """Uniform random action with probability ``epsilon``, else argmax (first on ties)."""
-    key_explore, key_action = jax.random.split(key)
-    random_action = jax.random.randint(key_action, (), 0, q_values.shape[-1])
-    explore = jax.random.uniform(key_explore) < epsilon
-    return jnp.where(explore, random_action, jnp.argmax(q_values, axis=-1)).astype(jnp.int32)
+    draws = exploration_draws(key, q_values.shape[-1])
+    return epsilon_greedy_from_draws(draws, q_values, epsilon)
 
 
 def make_dqn(config: DQNConfig, obs_size: int, num_actions: int) -> DQN:

@@ -35,8 +35,15 @@ from flax import struct
 
 from rlmeta import buffer as replay
 from rlmeta.buffer import BufferState, Transition
-from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
-from rlmeta.envs.core import Environment, step_autoreset
+from rlmeta.dqn import (
+    DQNConfig,
+    DQNState,
+    epsilon_greedy_from_draws,
+    exploration_draws,
+    linear_schedule,
+    make_dqn,
+)
+from rlmeta.envs.core import Environment, autoreset_draws, step_autoreset_presampled
 from rlmeta.model import ModelConfig, ModelState, make_model
 
 PAPER_TOTAL_STEPS = {"mountaincar": 150_000, "acrobot": 120_000}
@@ -240,22 +247,33 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
         key, plan_key = jax.random.split(state.key)
         real, model_state = state.real, state.model  # read-only here
 
+        def step_draws(step_key, index):
+            # Every random number of step `index`, from its key alone: drawn for all P
+            # steps in one vmapped call before the scan (the same bits as drawing inside
+            # it, far fewer PRNG kernels per step on CPU).
+            k_start, k_act, k_sample = jax.random.split(step_key, 3)
+            start_row = jax.random.randint(k_start, (), 0, jnp.maximum(real.size, 1))
+            # D' is emptied first and gets one row per step: it holds index + 1 rows.
+            batch_rows = replay.indices_for_size(k_sample, config.dqn.batch_size, index + 1)
+            return start_row, exploration_draws(k_act, num_actions), batch_rows
+
         def rollouts(operand):
             agent, synthetic = operand
 
-            def body(carry, step_key):
+            def body(carry, draws):
                 agent, synthetic, obs, steps_in_rollout = carry
-                k_start, k_act, k_sample = jax.random.split(step_key, 3)
-                start_row = jax.random.randint(k_start, (), 0, jnp.maximum(real.size, 1))
+                start_row, explore, batch_rows = draws
                 start_obs = jax.lax.dynamic_slice_in_dim(real.data[start_row], 0, obs_size)
                 obs = jnp.where(steps_in_rollout == 0, start_obs, obs)
-                action = dqn.act(agent.params, k_act, obs, config.rollout_epsilon)
+                action = epsilon_greedy_from_draws(
+                    explore, dqn.q_values(agent.params, obs), config.rollout_epsilon
+                )
                 next_obs, reward, logit = model.predict(model_state, obs, action)
                 terminal = logit > 0.0
                 synthetic = replay.add(
                     synthetic, Transition(obs, action, reward, next_obs, terminal)
                 )
-                batch = replay.sample(synthetic, k_sample, config.dqn.batch_size, obs_size)
+                batch = replay.unpack(jnp.take(synthetic.data, batch_rows, axis=0), obs_size)
                 agent, _ = dqn.update(agent, batch, has_model)
                 steps_in_rollout = steps_in_rollout + 1
                 restart = jnp.logical_or(steps_in_rollout >= k, terminal)
@@ -264,9 +282,8 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
 
             carry = (agent, replay.clear(synthetic), jnp.zeros((obs_size,), jnp.float32),
                      jnp.zeros((), jnp.int32))
-            (agent, synthetic, _, _), _ = jax.lax.scan(
-                body, carry, jax.random.split(plan_key, P)
-            )
+            draws = jax.vmap(step_draws)(jax.random.split(plan_key, P), jnp.arange(P))
+            (agent, synthetic, _, _), _ = jax.lax.scan(body, carry, draws)
             return agent, synthetic
 
         agent, synthetic = jax.lax.cond(
@@ -282,21 +299,31 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
         params = state.env_params
         m = config.max_episodes_per_phase
 
-        def body(carry, step_key):
-            agent, real, env_state, obs, step, log = carry
+        capacity = state.real.data.shape[0]
+
+        def step_draws(step_key, index):
+            # Every random number of step `index` (see `plan`): drawn for all P steps in
+            # one vmapped call. D gets one row per step, so its size is known ahead.
             k_act, k_env, k_sample = jax.random.split(step_key, 3)
+            size = jnp.minimum(state.real.size + index + 1, capacity)
+            return (exploration_draws(k_act, num_actions), autoreset_draws(env, k_env, params),
+                    replay.indices_for_size(k_sample, config.dqn.batch_size, size))
+
+        def body(carry, draws):
+            agent, real, env_state, obs, step, log = carry
+            explore, (key_step, reset), batch_rows = draws
             epsilon = linear_schedule(
                 step, config.epsilon_start, config.epsilon_end,
                 config.epsilon_decay_begin, config.epsilon_decay_steps,
             )
-            action = dqn.act(agent.params, k_act, obs, epsilon)
-            next_obs, env_state, reward, terminated, truncated, info = step_autoreset(
-                env, k_env, env_state, action, params
+            action = epsilon_greedy_from_draws(explore, dqn.q_values(agent.params, obs), epsilon)
+            next_obs, env_state, reward, terminated, truncated, info = (
+                step_autoreset_presampled(env, key_step, reset, env_state, action, params)
             )
             real = replay.add(
                 real, Transition(obs, action, reward, info["final_observation"], terminated)
             )
-            batch = replay.sample(real, k_sample, config.dqn.batch_size, obs_size)
+            batch = replay.unpack(jnp.take(real.data, batch_rows, axis=0), obs_size)
             agent, _ = dqn.update(agent, batch)
 
             # Episode bookkeeping for the phase statistics.
@@ -330,9 +357,8 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
         log = log.replace(count=jnp.zeros_like(log.count), return_sum=jnp.zeros_like(log.return_sum),
                           length_sum=jnp.zeros_like(log.length_sum))
         carry = (state.agent, state.real, state.env_state, state.obs, state.step, log)
-        (agent, real, env_state, obs, step, log), _ = jax.lax.scan(
-            body, carry, jax.random.split(phase_key, P)
-        )
+        draws = jax.vmap(step_draws)(jax.random.split(phase_key, P), jnp.arange(P))
+        (agent, real, env_state, obs, step, log), _ = jax.lax.scan(body, carry, draws)
         return state.replace(agent=agent, real=real, env_state=env_state, obs=obs,
                              step=step, episodes=log)
 

@@ -57,15 +57,24 @@ def _primes_above(start: int, count: int) -> list[int]:
 _PRIMES = _primes_above(_AFFINE_LIMIT, 64)
 
 
-def _affine_permute(i, key, n):
-    """A random bijection of [0, n): ``(a * i + c) mod n`` with ``a`` coprime to ``n``.
-
-    int32-exact for ``n <= 2**20`` (the product is split into 10-bit halves).
-    """
+def _affine_draws(key, n):
+    """The random multiplier and offset of one `_affine_permute` bijection of [0, n)."""
     k_a, k_c = jax.random.split(key)
     n = jnp.maximum(n, 1)
     a = jnp.asarray(_PRIMES, jnp.int32)[jax.random.randint(k_a, (), 0, len(_PRIMES))] % n
     c = jax.random.randint(k_c, (), 0, n)
+    return a, c
+
+
+def _affine_permute(i, key, n, draws=None):
+    """A random bijection of [0, n): ``(a * i + c) mod n`` with ``a`` coprime to ``n``.
+
+    int32-exact for ``n <= 2**20`` (the product is split into 10-bit halves). ``draws``:
+    ``_affine_draws(key, n)`` computed once by a caller that applies the same bijection
+    many times (the PRNG is then not re-run per call; same result).
+    """
+    a, c = _affine_draws(key, n) if draws is None else draws
+    n = jnp.maximum(n, 1)
     hi, lo = i // 1024, i % 1024
     return (((a * hi) % n) * 1024 % n + a * lo % n + c) % n
 
@@ -262,6 +271,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         batch_size = config.batch_size
         num_train = context.num_train
         key, epoch_key = jax.random.split(carry.key)
+        # One bijection per epoch: draw it once, not in every minibatch step.
+        epoch_bijection = _affine_draws(epoch_key, num_train)
 
         def train_index(ordinal):  # k-th training transition -> buffer row
             per = VALIDATION_EVERY - 1
@@ -271,7 +282,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
             params, opt_state = params_opt
             pos = (b * batch_size + jnp.arange(batch_size)) % jnp.maximum(num_train, 1)
             # ... re-shuffled each epoch by a random affine bijection of positions.
-            pos = _affine_permute(pos, epoch_key, num_train)
+            pos = _affine_permute(pos, epoch_key, num_train, epoch_bijection)
             rows = jnp.take(context.data, train_index(context.order[pos]), axis=0)
             grads = jax.grad(loss)(params, context.normalizer, replay.unpack(rows, obs_size))
             updates, opt_state = optimizer.update(grads, opt_state, params)

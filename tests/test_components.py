@@ -11,7 +11,16 @@ import pytest
 from rlmeta import buffer as replay
 from rlmeta import schedules
 from rlmeta.buffer import Transition
-from rlmeta.dqn import DQNConfig, linear_schedule, make_dqn
+from rlmeta.dqn import (
+    DQNConfig,
+    epsilon_greedy,
+    epsilon_greedy_from_draws,
+    exploration_draws,
+    linear_schedule,
+    make_dqn,
+)
+from rlmeta.envs import make
+from rlmeta.envs.core import autoreset_draws, step_autoreset, step_autoreset_presampled
 from rlmeta.model import ModelConfig, make_model
 
 
@@ -100,6 +109,36 @@ def test_dqn_inactive_update_is_a_noop_and_target_period():
     chex.assert_trees_all_equal(s2.target_params, state.params)  # not copied yet
     s3, _ = dqn.update(s2, batch)
     chex.assert_trees_all_equal(s3.target_params, s3.params)  # copied at update 3
+
+
+def test_bulk_draws_equal_per_step_draws():
+    """The Dyna loops draw every step's random numbers in one vmapped call before the
+    scan; that is a pure speed-up only if those are the bits the scan would draw."""
+    env, params = make("mountaincar", "paper-train")
+    keys = jax.random.split(jax.random.PRNGKey(5), 64)
+    sizes = jnp.arange(64) * 7 - 3  # includes empty (<= 0) buffers
+
+    def draws(key, size):
+        return (exploration_draws(key, 3), autoreset_draws(env, key, params),
+                replay.indices_for_size(key, 32, size))
+
+    bulk = jax.jit(jax.vmap(draws))(keys, sizes)
+    _, looped = jax.lax.scan(lambda c, x: (c, draws(*x)), None, (keys, sizes))
+    chex.assert_trees_all_equal(bulk, looped)
+    # ... and what the per-step functions draw from the same keys.
+    key, size = keys[9], sizes[9]
+    buf = replay.init(600, 2).replace(size=jnp.int32(size))
+    np.testing.assert_array_equal(replay.sample_indices(buf, key, 32), bulk[2][9])
+    q = jnp.array([0.3, -1.0, 2.0])
+    for epsilon in (0.0, 0.5, 1.0):
+        assert int(epsilon_greedy(key, q, epsilon)) == int(
+            epsilon_greedy_from_draws(jax.tree.map(lambda x: x[9], bulk[0]), q, epsilon))
+    _, state = env.reset(keys[0], params)
+    state = state.replace(time=params.max_steps_in_episode - 1)  # this step truncates
+    direct = step_autoreset(env, key, state, 2, params)
+    presampled = step_autoreset_presampled(env, *jax.tree.map(lambda x: x[9], bulk[1]),
+                                           state, 2, params)
+    chex.assert_trees_all_equal(direct, presampled)
 
 
 def test_linear_schedule():

@@ -80,11 +80,32 @@ def step_autoreset(env: Environment, key, state, action, params):
     next observation). ``info["initial_observation"]`` is the reset observation that was
     sampled (equal to ``obs`` where the episode ended; meaningless otherwise).
     """
+    key_step, reset = autoreset_draws(env, key, params)
+    return step_autoreset_presampled(env, key_step, reset, state, action, params)
+
+
+def autoreset_draws(env: Environment, key, params):
+    """The random part of `step_autoreset(env, key, ...)`: ``(key_step, (obs, state))``.
+
+    ``(obs, state)`` is the reset a step with ``key`` would fall back on. Depends on
+    ``key`` and ``params`` only, so a loop can draw all its steps' resets in one
+    vmapped call before it starts (the same bits, far fewer PRNG kernels per step on
+    CPU) and pass them to `step_autoreset_presampled`.
+    """
     key_step, key_reset = jax.random.split(key)
+    return key_step, env.reset(key_reset, params)
+
+
+def step_autoreset_presampled(env: Environment, key_step, reset, state, action, params):
+    """`step_autoreset` given its draws ``(key_step, reset)`` from `autoreset_draws`.
+
+    ``step_autoreset_presampled(env, *autoreset_draws(env, key, params), state, action,
+    params)`` equals ``step_autoreset(env, key, state, action, params)`` bit for bit.
+    """
+    obs_reset, state_reset = reset
     obs_step, state_step, reward, terminated, truncated, info = env.step(
         key_step, state, action, params
     )
-    obs_reset, state_reset = env.reset(key_reset, params)
     done = jnp.logical_or(terminated, truncated)
     state_next = jax.tree.map(
         lambda r, s: jnp.where(done, r, s), state_reset, state_step
