@@ -25,6 +25,9 @@ def run_env(tmp_path_factory):
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""),
         # The CLI splits batches over one CPU device per core; fix it at 2 (CI has 2).
-        XLA_FLAGS="--xla_force_host_platform_device_count=2",
+        # The CLI tests check the study's plumbing (outputs, resume, errors), not kernel
+        # numerics (the in-process tests do, fully optimised), so their subprocesses
+        # skip XLA's backend optimisation: ~25% less CPU per smoke study (compile-bound).
+        XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0",
     )
     return env

@@ -130,11 +130,8 @@ def test_vmap_invariance_and_determinism(batched_runs):
 # test_different_seeds_are_different_runs lives in test_golden.py (it reuses that batch).
 
 
-@pytest.mark.parametrize("name", ["mountaincar", "acrobot"])
-def test_small_end_to_end(name):
-    env, params = make(name, "paper-test")
-    dyna = make_dyna(env, tiny_config())
-    state, stats, score = jax.jit(dyna.run)(jax.random.PRNGKey(0), params, jnp.array([0, 8, 4]))
+def _check_small_run(env, params, state, stats, score):
+    """Bookkeeping and sanity of one tiny run (3 phases of 200 steps, <= 3 model epochs)."""
     assert int(state.step) == 600 and int(state.phase) == 3
     assert int(state.real.size) == 600
     limit = params.max_steps_in_episode
@@ -145,9 +142,24 @@ def test_small_end_to_end(name):
     # The real buffer holds the true next observation, never a reset one: MountainCar's
     # velocity changes by at most 0.07 + |force| + gravity per step.
     rows = replay.unpack(state.real.data, env.observation_size)
-    if name == "mountaincar":
+    if env.name == "mountaincar":
         dv = np.abs(np.asarray(rows.next_obs[:, 1] - rows.obs[:, 1]))
         assert dv.max() < 0.01
+
+
+def test_small_end_to_end_mountaincar(mountaincar, batched_runs):
+    """Every run of the mixed-K MountainCar batch (its program is compiled once, above)."""
+    env, params = mountaincar
+    state, stats, score = batched_runs[4]
+    for i in range(score.shape[0]):
+        _check_small_run(env, params, *jax.tree.map(lambda x: x[i], (state, stats, score)))
+
+
+def test_small_end_to_end_acrobot():
+    env, params = make("acrobot", "paper-test")
+    dyna = make_dyna(env, tiny_config())
+    out = jax.jit(dyna.run)(jax.random.PRNGKey(0), params, jnp.array([0, 8, 4]))
+    _check_small_run(env, params, *out)
 
 
 def test_evaluate_is_greedy_and_deterministic(mountaincar):
@@ -167,7 +179,10 @@ def test_unbatched_k_keeps_planning_a_real_branch(mountaincar):
     dyna = make_dyna(env, tiny_config())
     states = jax.vmap(dyna.init, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2),
                                                     params)
-    unbatched = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(states, 0).compile()
-    batched = jax.jit(jax.vmap(dyna.plan)).lower(states, jnp.zeros(2, jnp.int32)).compile()
+    # XLA's HLO passes (which could turn a conditional into a select) all run; only the
+    # LLVM backend optimisation is skipped, to halve these two compiles' time.
+    fast = {"xla_backend_optimization_level": 0}
+    unbatched = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(states, 0).compile(fast)
+    batched = jax.jit(jax.vmap(dyna.plan)).lower(states, jnp.zeros(2, jnp.int32)).compile(fast)
     assert "conditional" in unbatched.as_text()
     assert "conditional" not in batched.as_text()

@@ -1,5 +1,6 @@
 """Golden run: a small fixed-seed Dyna-DQN batch must keep producing the recorded numbers
-(and, from the same batch, different seeds give different runs).
+(and, from the same batch, different seeds give different runs, and the batch sharded
+over several devices gives the same runs).
 
 Guards optimisations (issue 5): a change to the inner loop that is meant to be a pure
 speed-up must leave these results unchanged. Tolerance: integer statistics exactly,
@@ -18,6 +19,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import chex
 import numpy as np
 import pytest
 
@@ -26,6 +28,7 @@ from helpers import tiny_config  # noqa: E402
 
 from rlmeta.dyna import make_dyna  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
+from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden_run.json")
 # MountainCar paper-train, 3 phases of 200 steps, 3 seeds; decisions K = 0, 4, 16 (so
@@ -43,12 +46,13 @@ def _checksums(tree) -> list[float]:
     return np.stack([flat.sum(1), (flat ** 2).sum(1)], axis=1).tolist()
 
 
-def golden_batch():
-    """Run the golden batch: ``(final states, PhaseStats [3, phases], scores)``."""
+def golden_batch(mesh=None):
+    """Run the golden batch: ``(final states, PhaseStats [3, phases], scores)``, on one
+    device, or split over ``mesh`` (`rlmeta.parallel.shard_runs`)."""
     env, params = make("mountaincar", "paper-train")
     dyna = make_dyna(env, tiny_config())
     keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
-    run = jax.jit(jax.vmap(dyna.run, in_axes=(0, None, None)))
+    run = jax.jit(shard_runs(dyna.run, (0, None, None), mesh))
     return run(keys, params, jnp.asarray(ROLLOUT_LENGTHS, jnp.int32))
 
 
@@ -90,6 +94,22 @@ def test_different_seeds_are_different_runs(batch):
     assert len(set(starts.tolist())) == 3
     losses = np.asarray(stats.model_validation_loss)
     assert len(set(losses[:, -1].tolist())) == 3
+
+
+def test_sharded_batch_equals_single_device(batch):
+    """The same batch split over 3 of the 4 CPU devices (tests/conftest.py), one run per
+    device, equals the single-device batch (issue 5): integer statistics exactly, floats
+    to the tolerance of batched-kernel rounding."""
+    mesh = batch_mesh(len(SEEDS))
+    assert mesh.size == 3
+    state_1, stats_1, score_1 = batch
+    state_3, stats_3, score_3 = golden_batch(mesh)
+    assert len(score_3.sharding.device_set) == 3
+    chex.assert_trees_all_close(state_3.agent.params, state_1.agent.params, atol=1e-6, rtol=1e-6)
+    chex.assert_trees_all_close(state_3.model.params, state_1.model.params, atol=1e-6, rtol=1e-6)
+    np.testing.assert_allclose(score_3, score_1, atol=1e-4)
+    for field in ["num_episodes", "model_epochs", "synthetic_updates", "real_updates", "step"]:
+        np.testing.assert_array_equal(getattr(stats_3, field), getattr(stats_1, field))
 
 
 if __name__ == "__main__":

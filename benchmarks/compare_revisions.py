@@ -1,0 +1,181 @@
+"""Before/after of a hot-path change: one Dyna phase timed at two git revisions.
+
+Checks out ``--before`` (default ``HEAD``) into a temporary `git worktree`, then times the
+same phase with that tree and with the working tree (``--after``, default: the working
+tree as it is), each in its own process, alternating ``--rounds`` times (B A B A ...), so
+that a noisy machine's slow spells hit both. Each process builds the same start state
+(``--fill-phases`` phases with K = 0 from a fixed seed, the paper config), compiles
+``jit(vmap(run_phase))`` (compile time reported apart), runs it once to warm up, then
+times ``--repeats`` calls (each ended with `block_until_ready`) and saves the phase's
+outputs; the parent checks that both revisions produced the same bits.
+
+    python benchmarks/compare_revisions.py --before HEAD~1          # ~8 min on 2 cores
+    python benchmarks/compare_revisions.py --before aaef86f --env acrobot --batch 32
+
+Writes ``benchmarks/results/compare_revisions.json`` (``--out``): per round and revision
+the compile time and every timed call; per revision the best and median steps/s; and
+whether the outputs are bit-identical (else the largest absolute difference per leaf).
+Only the revisions' own `rlmeta` package is used: the measured program is built from the
+public API (`make_dyna`, `DynaConfig.paper`, `rlmeta.envs.make`), which both must have.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+# Runs in a child process whose cwd and PYTHONPATH are one revision's tree.
+CHILD = r"""
+import json, sys, time
+import numpy as np
+import jax, jax.numpy as jnp
+from rlmeta.dyna import DynaConfig, make_dyna
+from rlmeta.envs import make
+
+env_name, batch, k, fill, repeats, out = sys.argv[1:7]
+batch, k, fill, repeats = int(batch), int(k), int(fill), int(repeats)
+env, params = make(env_name, "paper-train")
+dyna = make_dyna(env, DynaConfig.paper(env_name))
+phase = jax.vmap(dyna.run_phase, in_axes=(0, None))
+state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(
+    jax.random.split(jax.random.PRNGKey(0), batch), params)
+fill_phase = jax.jit(phase)
+for _ in range(fill):
+    state, _ = fill_phase(state, 0)
+t0 = time.perf_counter()
+compiled = jax.jit(phase).lower(state, k).compile()
+compile_s = time.perf_counter() - t0
+result = jax.block_until_ready(compiled(state, k))
+times = []
+for _ in range(repeats):
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(state, k))
+    times.append(time.perf_counter() - t0)
+leaves = {str(i): np.asarray(x) for i, x in enumerate(jax.tree.leaves(result))}
+np.savez(out + ".npz", **leaves)
+with open(out + ".json", "w") as f:
+    json.dump({"compile_s": compile_s, "run_s": times, "jax": jax.__version__,
+               "device": str(jax.devices()[0]),
+               "real_steps": batch * dyna.config.phase_steps}, f)
+"""
+
+
+def child(tree: Path, args, out: str) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    # One XLA device: the phase runs as the single-device program on both revisions.
+    env.pop("XLA_FLAGS", None)
+    cmd = [sys.executable, "-c", CHILD, args.env, str(args.batch), str(args.k),
+           str(args.fill_phases), str(args.repeats), out]
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
+    if proc.returncode:
+        raise RuntimeError(f"revision at {tree} failed:\n{proc.stderr[-3000:]}")
+    with open(out + ".json") as f:
+        return json.load(f)
+
+
+def compare_outputs(before: str, after: str) -> dict:
+    import numpy as np
+
+    a, b = np.load(before + ".npz"), np.load(after + ".npz")
+    if sorted(a.files) != sorted(b.files):
+        return {"bit_identical": False, "note": "different output structure"}
+    diffs = {}
+    for name in a.files:
+        x, y = a[name], b[name]
+        if x.shape != y.shape:
+            diffs[name] = "shape"
+        elif not np.array_equal(x, y, equal_nan=True):
+            diffs[name] = float(np.nanmax(np.abs(x.astype(np.float64) - y.astype(np.float64))))
+    return {"bit_identical": not diffs, "max_abs_diff_by_leaf": diffs}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--before", default="HEAD", help="git revision of the 'before'")
+    ap.add_argument("--after", default=None,
+                    help="git revision of the 'after' (default: the working tree)")
+    ap.add_argument("--env", default="mountaincar", choices=["mountaincar", "acrobot"])
+    ap.add_argument("--batch", type=int, default=16, help="vmapped runs B")
+    ap.add_argument("--k", type=int, default=16, help="rollout length of the timed phase")
+    ap.add_argument("--fill-phases", type=int, default=1,
+                    help="K = 0 phases before the timed one (>= 1, so that it plans)")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=1, help="timed calls per process")
+    ap.add_argument("--out", type=Path,
+                    default=REPO / "benchmarks" / "results" / "compare_revisions.json")
+    args = ap.parse_args(argv)
+    if args.batch < 1 or args.rounds < 1 or args.repeats < 1 or args.fill_phases < 1:
+        ap.error("--batch, --rounds, --repeats and --fill-phases must be >= 1")
+
+    def rev_id(rev):
+        return subprocess.run(["git", "rev-parse", "--short", rev], cwd=REPO, check=True,
+                              capture_output=True, text=True).stdout.strip()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        trees, labels = {}, {}
+        for name, rev in (("before", args.before), ("after", args.after)):
+            if rev is None:
+                trees[name], labels[name] = REPO, "working tree"
+                continue
+            path = Path(tmp) / name
+            subprocess.run(["git", "worktree", "add", "--detach", str(path), rev], cwd=REPO,
+                           check=True, capture_output=True)
+            trees[name], labels[name] = path, rev_id(rev)
+        try:
+            rounds = []
+            for r in range(args.rounds):
+                record = {}
+                for name in ("before", "after"):
+                    out = os.path.join(tmp, f"{name}{r}")
+                    record[name] = child(trees[name], args, out)
+                    best = min(record[name]["run_s"])
+                    print(f"round {r + 1}/{args.rounds} {name:6s} ({labels[name]}): compile "
+                          f"{record[name]['compile_s']:.1f}s, phase {best:.2f}s = "
+                          f"{record[name]['real_steps'] / best:,.0f} real steps/s", flush=True)
+                rounds.append(record)
+            equal = compare_outputs(os.path.join(tmp, "before0"), os.path.join(tmp, "after0"))
+        finally:
+            for name, rev in (("before", args.before), ("after", args.after)):
+                if rev is not None:
+                    subprocess.run(["git", "worktree", "remove", "--force", str(trees[name])],
+                                   cwd=REPO, capture_output=True)
+
+    summary = {}
+    for name in ("before", "after"):
+        times = [t for rec in rounds for t in rec[name]["run_s"]]
+        steps = rounds[0][name]["real_steps"]
+        summary[name] = {"revision": labels[name], "best_steps_per_sec": steps / min(times),
+                         "median_steps_per_sec": steps / statistics.median(times),
+                         "compile_s": [rec[name]["compile_s"] for rec in rounds]}
+    speedup = summary["after"]["best_steps_per_sec"] / summary["before"]["best_steps_per_sec"]
+    wins = sum(min(rec["after"]["run_s"]) < min(rec["before"]["run_s"]) for rec in rounds)
+    print(f"best: before {summary['before']['best_steps_per_sec']:,.0f}, after "
+          f"{summary['after']['best_steps_per_sec']:,.0f} real steps/s ({speedup:.2f}x; after "
+          f"faster in {wins}/{args.rounds} rounds); outputs bit-identical: "
+          f"{equal['bit_identical']}")
+    report = {
+        "benchmark": "compare_revisions",
+        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+        "cpu_count": os.cpu_count(),
+        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "summary": summary, "speedup_best": speedup, "after_faster_rounds": wins,
+        "outputs": equal, "rounds": rounds,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()
