@@ -4,8 +4,8 @@ Checks out ``--before`` (default ``HEAD``) into a temporary `git worktree`, then
 same phase with that tree and with the working tree (``--after``, default: the working
 tree as it is), each in its own process, alternating ``--rounds`` times (B A B A ...), so
 that a noisy machine's slow spells hit both. Each process builds the same start state
-(``--fill-phases`` phases with K = 0 from a fixed seed, the paper config), compiles
-``jit(vmap(run_phase))`` (compile time reported apart), runs it once to warm up, then
+(``--fill-phases`` phases with K = 0 from a fixed seed, the paper config) with the same
+compiled ``jit(vmap(run_phase))`` (compile time reported apart), runs it once more to warm up, then
 times ``--repeats`` calls (each ended with `block_until_ready`) and saves the phase's
 outputs; the parent checks that both revisions produced the same bits.
 
@@ -48,12 +48,11 @@ dyna = make_dyna(env, DynaConfig.paper(env_name))
 phase = jax.vmap(dyna.run_phase, in_axes=(0, None))
 state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(
     jax.random.split(jax.random.PRNGKey(0), batch), params)
-fill_phase = jax.jit(phase)
-for _ in range(fill):
-    state, _ = fill_phase(state, 0)
 t0 = time.perf_counter()
-compiled = jax.jit(phase).lower(state, k).compile()
+compiled = jax.jit(phase).lower(state, k).compile()  # K traced: one program for all K
 compile_s = time.perf_counter() - t0
+for _ in range(fill):
+    state, _ = compiled(state, 0)
 result = jax.block_until_ready(compiled(state, k))
 times = []
 for _ in range(repeats):
