@@ -20,9 +20,9 @@ Choices SPEC leaves open (also in docs/protocol.md):
   compared with the warm-started model's loss) and keeps the model from before that
   epoch; at most ``max_epochs`` epochs.
 - Under `jax.vmap`, `train` uses its own batching rule (`jax.custom_batching.custom_vmap`):
-  each epoch runs only on the runs still training, 4 lanes at a time, instead of every
-  run stepping until the batch's slowest stops (benchmarks/README.md, "Model training
-  under vmap").
+  each epoch runs only on the runs still training, 4 lanes at a time (or on the whole
+  batch while more than 3/4 of it is training), instead of every run stepping until the
+  batch's slowest stops (benchmarks/README.md, "Model training under vmap").
 """
 
 from __future__ import annotations
@@ -157,18 +157,25 @@ class Model(NamedTuple):
 
 
 def make_model(config: ModelConfig, obs_size: int, num_actions: int,
-               compact_vmap: bool = True, compact_lanes: int = 4) -> Model:
+               compact_vmap: bool = True, compact_lanes: int = 4,
+               full_width_above: float = 0.75) -> Model:
     """Build the model's pure functions for ``obs_size`` observations, ``num_actions``.
 
     ``train(state, buf, key)`` works on one run. Under `jax.vmap` with ``compact_vmap``
     (the default) it uses a batching rule (`jax.custom_batching.custom_vmap`) that runs
-    each epoch only on the runs still training, ``compact_lanes`` runs at a time. Per run
+    each epoch only on the runs still training, ``compact_lanes`` runs at a time, except
+    while more than ``full_width_above`` of the batch is still training: then the epoch
+    runs on the whole batch at once (wide batched kernels cost less per run than 4-lane
+    ones on large buffers: 0.24 vs 0.35 s per run-epoch at D = 140k, B = 32), as the
+    plain vmap does. ``full_width_above=1.0`` always compacts. Per run
     it computes what a plain ``vmap`` (``compact_vmap=False``, which steps every run until
     the slowest stops) computes, up to the rounding of batched kernels, which differs with
     the number of runs sharing them. Under nested vmaps only the innermost uses the rule.
     """
     if compact_lanes < 1:
         raise ValueError(f"compact_lanes must be >= 1, got {compact_lanes}")
+    if not 0.0 <= full_width_above <= 1.0:
+        raise ValueError(f"full_width_above must be in [0, 1], got {full_width_above}")
     nets = {
         "delta": MLP(config.delta_hidden, obs_size, layer_norm=True),
         "terminal": MLP(config.terminal_hidden, 1, layer_norm=True),
@@ -322,9 +329,10 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         ``B * max(epochs)`` epochs. Here each epoch gathers the runs still training,
         ``compact_lanes`` at a time, runs the epoch on them and scatters the results
         back, so the cost follows the number of runs still training. On CPU a vmapped
-        epoch cost about the same per run at 4 lanes as at 16 (at D = 40k;
-        benchmarks/README.md), so small chunks lose little, and one compiled epoch serves
-        every chunk. Per run the arithmetic is `train_one`'s (batched kernels may round
+        epoch cost about the same per run at 4 lanes as at 16 at D = 40k, but 1.5x more
+        at 4 lanes than at 32 at D = 140k (benchmarks/README.md), so while more than
+        ``full_width_above`` of the runs train, the epoch runs on the whole batch
+        instead (stopped runs masked, as in the plain vmap). Per run the arithmetic is `train_one`'s (batched kernels may round
         differently with the number of lanes).
         """
         args = jax.tree.map(
@@ -355,8 +363,19 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
             num_chunks = (jnp.sum(active) + lanes - 1) // lanes
             return jax.lax.fori_loop(0, num_chunks, chunk, carry)
 
-        carry = jax.lax.while_loop(lambda c: jnp.any(jax.vmap(_training)(c)),
-                                   epoch_of_active, carry)
+        def epoch_of_all(carry):
+            # The whole batch at once (plain-vmap style); stopped runs keep their state.
+            active = jax.vmap(_training)(carry)
+            new = vmapped_epoch(context, carry)
+            keep = lambda n, o: jnp.where(active.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
+            return jax.tree.map(keep, new, carry)
+
+        def epoch(carry):
+            active = jax.vmap(_training)(carry)
+            wide = jnp.sum(active) > full_width_above * axis_size
+            return jax.lax.cond(wide, epoch_of_all, epoch_of_active, carry)
+
+        carry = jax.lax.while_loop(lambda c: jnp.any(jax.vmap(_training)(c)), epoch, carry)
         out = jax.vmap(_finish)(context, carry, initial_loss)
         return out, jax.tree.map(lambda _: True, out)
 

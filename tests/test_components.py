@@ -181,12 +181,16 @@ def test_model_learns_linear_dynamics_and_early_stops():
     assert float(accuracy) > 0.95
 
 
-@pytest.mark.parametrize("compact", [dict(compact_vmap=False), dict(compact_lanes=2)],
-                         ids=["plain-vmap", "compact-2-lanes"])
+@pytest.mark.parametrize(
+    "compact",
+    [dict(compact_vmap=False), dict(compact_lanes=2, full_width_above=1.0),
+     dict(compact_lanes=2, full_width_above=0.5)],
+    ids=["plain-vmap", "compact-2-lanes", "wide-then-compact"])
 def test_model_early_stopping_is_per_run_under_vmap(compact):
     """Runs of one vmapped training stop at their own epochs and equal solo training,
     with the plain vmap and with the compacting batching rule (3 runs in chunks of 2
-    lanes, so runs change lanes as they stop)."""
+    lanes, so runs change lanes as they stop; and whole-batch epochs while more than
+    half of the runs train, chunks after)."""
     config = ModelConfig(max_epochs=100)
     model = make_model(config, 2, 3, **compact)
     bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 1000, noise=0.1 * (i + 1))[0]
@@ -224,6 +228,8 @@ def test_model_compact_rule_broadcasts_unbatched_arguments():
     chex.assert_trees_all_close(plain.params, compact.params, atol=1e-6)
     with pytest.raises(ValueError, match="compact_lanes"):
         make_model(ModelConfig(), 2, 3, compact_lanes=0)
+    with pytest.raises(ValueError, match="full_width_above"):
+        make_model(ModelConfig(), 2, 3, full_width_above=1.5)
 
 
 def test_schedules_hand_checked():
