@@ -70,7 +70,8 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         compiled[name] = jax.jit(jax.vmap(model.train)).lower(state, buf, keys).compile()
         epochs = np.asarray(jax.block_until_ready(compiled[name](state, buf, keys))[1].epochs)
-        records[name] = {"compile_and_first_call_s": time.perf_counter() - t0, "epochs_kept": epochs.tolist(),
+        records[name] = {"compile_and_first_call_s": time.perf_counter() - t0,
+                         "epochs_kept": epochs.tolist(),
                          "run_epochs_needed": int(np.minimum(epochs + 1, args.max_epochs).sum()),
                          "run_s": []}
     for _ in range(args.repeats):
@@ -80,8 +81,9 @@ def main(argv=None) -> dict:
             records[name]["run_s"].append(time.perf_counter() - t0)
     for name, rec in records.items():
         rec["best_s"] = min(rec["run_s"])
-        print(f"{name:36s} {rec['best_s']:7.2f} s  (compile + first call {rec["compile_and_first_call_s"]:.1f} s; epochs kept "
-              f"{rec['epochs_kept']})", flush=True)
+        print(f"{name:36s} {rec['best_s']:7.2f} s  (compile + first call "
+              f"{rec['compile_and_first_call_s']:.1f} s; epochs kept {rec['epochs_kept']})",
+              flush=True)
     report = {
         "benchmark": "model_training_synthetic",
         "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
