@@ -170,7 +170,9 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
     plain vmap does. ``full_width_above=1.0`` always compacts. Per run
     it computes what a plain ``vmap`` (``compact_vmap=False``, which steps every run until
     the slowest stops) computes, up to the rounding of batched kernels, which differs with
-    the number of runs sharing them. Under nested vmaps only the innermost uses the rule.
+    the number of runs sharing them. Under nested vmaps only the innermost uses the rule (and the
+    outer one batches its whole-batch-or-chunks `cond` into a select that runs both: nest
+    the batch axes into one instead).
     """
     if compact_lanes < 1:
         raise ValueError(f"compact_lanes must be >= 1, got {compact_lanes}")

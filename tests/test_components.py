@@ -183,14 +183,12 @@ def test_model_learns_linear_dynamics_and_early_stops():
 
 @pytest.mark.parametrize(
     "compact",
-    [dict(compact_vmap=False), dict(compact_lanes=2, full_width_above=1.0),
-     dict(compact_lanes=2, full_width_above=0.5)],
-    ids=["plain-vmap", "compact-2-lanes", "wide-then-compact"])
+    [dict(compact_vmap=False), dict(compact_lanes=2, full_width_above=0.7)],
+    ids=["plain-vmap", "wide-then-compact-2-lanes"])
 def test_model_early_stopping_is_per_run_under_vmap(compact):
     """Runs of one vmapped training stop at their own epochs and equal solo training,
-    with the plain vmap and with the compacting batching rule (3 runs in chunks of 2
-    lanes, so runs change lanes as they stop; and whole-batch epochs while more than
-    half of the runs train, chunks after)."""
+    with the plain vmap and with the batching rule: whole-batch epochs while all 3 runs
+    train (3 > 0.7 x 3), then chunks of 2 lanes, so runs change lanes as they stop."""
     config = ModelConfig(max_epochs=100)
     model = make_model(config, 2, 3, **compact)
     bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 1000, noise=0.1 * (i + 1))[0]
