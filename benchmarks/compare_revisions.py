@@ -22,7 +22,6 @@ public API (`make_dyna`, `DynaConfig.paper`, `rlmeta.envs.make`), which both mus
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import statistics
@@ -30,6 +29,9 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import json_report  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -162,18 +164,9 @@ def main(argv=None) -> dict:
           f"{summary['after']['best_steps_per_sec']:,.0f} real steps/s ({speedup:.2f}x; after "
           f"faster in {wins}/{args.rounds} rounds); outputs bit-identical: "
           f"{equal['bit_identical']}")
-    report = {
-        "benchmark": "compare_revisions",
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "cpu_count": os.cpu_count(),
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "summary": summary, "speedup_best": speedup, "after_faster_rounds": wins,
-        "outputs": equal, "rounds": rounds,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return report
+    return json_report.write(args.out, "compare_revisions", args, summary=summary,
+                             speedup_best=speedup, after_faster_rounds=wins, outputs=equal,
+                             rounds=rounds)
 
 
 if __name__ == "__main__":

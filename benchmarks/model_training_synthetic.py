@@ -18,8 +18,6 @@ Writes ``benchmarks/results/model_training_synthetic.json`` (``--out``).
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import sys
 import time
@@ -32,6 +30,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from rlmeta import buffer as replay  # noqa: E402
 from rlmeta.model import ModelConfig, make_model  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import json_report  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 VARIANTS = {"plain vmap": dict(compact_vmap=False),
@@ -84,18 +84,9 @@ def main(argv=None) -> dict:
         print(f"{name:36s} {rec['best_s']:7.2f} s  (compile + first call "
               f"{rec['compile_and_first_call_s']:.1f} s; epochs kept {rec['epochs_kept']})",
               flush=True)
-    report = {
-        "benchmark": "model_training_synthetic",
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "jax_version": jax.__version__, "device": str(jax.devices()[0]),
-        "cpu_count": os.cpu_count(),
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "results": records,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return report
+    return json_report.write(args.out, "model_training_synthetic", args,
+                             jax_version=jax.__version__, device=str(jax.devices()[0]),
+                             results=records)
 
 
 if __name__ == "__main__":

@@ -18,8 +18,6 @@ Writes ``benchmarks/results/update_cost.json`` (``--out``).
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import sys
 import time
@@ -33,6 +31,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from rlmeta import buffer as replay  # noqa: E402
 from rlmeta.dqn import DQNConfig, make_dqn  # noqa: E402
 from rlmeta.model import ModelConfig, make_model  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import json_report  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 OBS, ACTIONS, ROWS = 2, 3, 1000  # MountainCar sizes
@@ -112,21 +112,10 @@ def main(argv=None) -> dict:
               f"({rec['dqn_update_us_per_vmapped_step']:8.1f} per step)   model step "
               f"{rec['model_step_us_per_run']:7.1f} us/run "
               f"({rec['model_step_us_per_vmapped_step']:8.1f} per step)", flush=True)
-    report = {
-        "benchmark": "update_cost",
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "jax_version": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "device_count": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "results": records,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return report
+    return json_report.write(
+        args.out, "update_cost", args, jax_version=jax.__version__,
+        device=str(jax.devices()[0]), device_count=jax.device_count(),
+        xla_flags=os.environ.get("XLA_FLAGS", ""), results=records)
 
 
 if __name__ == "__main__":
