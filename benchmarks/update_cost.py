@@ -39,23 +39,46 @@ OBS, ACTIONS, ROWS = 2, 3, 1000  # MountainCar sizes
 
 
 def looped(step_fn, steps: int, lanes: int):
-    """jit-able ``(states, key) -> states``: ``steps`` steps of ``step_fn`` per run."""
+    """jit-able ``(states, key) -> states``: ``steps`` steps of ``step_fn`` per run.
+
+    The minibatch indices of all steps are drawn before the loop, as the Dyna loop draws
+    them (`rlmeta.buffer.indices_for_size`): a `randint` inside the loop body would add
+    threefry's small `while` loops to every step (5-9 us per run at B = 16 in a
+    same-process A/B), which the measured functions do not pay in a real run.
+    """
     def run(states, key):
         data = jax.random.normal(key, (lanes, ROWS, replay.row_width(OBS)))
         data = data.at[..., OBS].set(jnp.floor(jnp.abs(data[..., OBS]) % ACTIONS))
 
         def one(state, rows, k):
-            def body(_, carry):
-                s, k = carry
-                k, sk = jax.random.split(k)
-                idx = jax.random.randint(sk, (32,), 0, ROWS)
-                return step_fn(s, replay.unpack(rows[idx], OBS)), k
+            indices = jax.random.randint(k, (steps, 32), 0, ROWS)  # [steps, batch]
 
-            return jax.lax.fori_loop(0, steps, body, (state, k))[0]
+            def body(i, s):
+                return step_fn(s, replay.unpack(rows[indices[i]], OBS))
+
+            return jax.lax.fori_loop(0, steps, body, state)
 
         return jax.vmap(one)(states, data, jax.random.split(key, lanes))
 
     return run
+
+
+def step_functions():
+    """``[(name, step_fn, init)]`` of the two measured steps (MountainCar sizes)."""
+    dqn = make_dqn(DQNConfig(), OBS, ACTIONS)
+    model = make_model(ModelConfig(), OBS, ACTIONS)
+    optimizer = optax.adam(ModelConfig().learning_rate)
+
+    def dqn_step(state, batch):
+        return dqn.update(state, batch)[0]
+
+    def model_step(state, batch):  # what one minibatch of model.train does
+        grads = jax.grad(model.loss)(state.params, state.normalizer, batch)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        return state.replace(params=optax.apply_updates(state.params, updates),
+                             opt_state=opt_state)
+
+    return [("dqn_update", dqn_step, dqn.init), ("model_step", model_step, model.init)]
 
 
 def time_it(fn, args, repeats: int) -> tuple[float, float]:
@@ -82,25 +105,11 @@ def main(argv=None) -> dict:
     if min(args.lanes) < 1 or args.steps < 1 or args.repeats < 1:
         ap.error("--lanes, --steps and --repeats must be >= 1")
 
-    dqn = make_dqn(DQNConfig(), OBS, ACTIONS)
-    model = make_model(ModelConfig(), OBS, ACTIONS)
-    optimizer = optax.adam(ModelConfig().learning_rate)
-
-    def dqn_step(state, batch):
-        return dqn.update(state, batch)[0]
-
-    def model_step(state, batch):  # what one minibatch of model.train does
-        grads = jax.grad(model.loss)(state.params, state.normalizer, batch)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        return state.replace(params=optax.apply_updates(state.params, updates),
-                             opt_state=opt_state)
-
     records = []
     for lanes in args.lanes:
         keys = jax.random.split(jax.random.PRNGKey(0), lanes)
         rec = {"lanes": lanes}
-        for name, step_fn, init in (("dqn_update", dqn_step, dqn.init),
-                                    ("model_step", model_step, model.init)):
+        for name, step_fn, init in step_functions():
             states = jax.vmap(init)(keys)
             best, compile_s = time_it(looped(step_fn, args.steps, lanes),
                                       (states, jax.random.PRNGKey(1)), args.repeats)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +23,7 @@ from rlmeta.dqn import (
 from rlmeta.envs import make
 from rlmeta.envs.core import autoreset_draws, step_autoreset, step_autoreset_presampled
 from rlmeta.model import ModelConfig, make_model
+from rlmeta.networks import MLP
 
 
 def _transition(i, obs_size=2):
@@ -139,6 +141,44 @@ def test_bulk_draws_equal_per_step_draws():
     presampled = step_autoreset_presampled(env, *jax.tree.map(lambda x: x[9], bulk[1]),
                                            state, 2, params)
     chex.assert_trees_all_equal(direct, presampled)
+
+
+class _FlaxDenseMLP(nn.Module):
+    """`rlmeta.networks.MLP` written with `flax.linen.Dense`: the reference."""
+
+    hidden_sizes: tuple
+    output_size: int
+    layer_norm: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden_sizes:
+            x = nn.Dense(width)(x)
+            x = nn.relu(nn.LayerNorm()(x) if self.layer_norm else x)
+        return nn.Dense(self.output_size)(x)
+
+
+class TestDense(chex.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_mlp_equals_flax_dense_mlp_and_its_gradients(self):
+        """Same parameters from the same key, the same forward bits, and autodiff's
+        gradients (the custom VJP only reorders the kernel-gradient sums), for inputs
+        of rank 1 (acting) and 3 (leading axes flattened by the VJP)."""
+        ours, ref = MLP((32, 16), 2, layer_norm=True), _FlaxDenseMLP((32, 16), 2, layer_norm=True)
+        for shape in [(5,), (4, 8, 5)]:
+            x = jax.random.normal(jax.random.PRNGKey(3), shape)
+            params = ours.init(jax.random.PRNGKey(0), x)
+            chex.assert_trees_all_equal(params, ref.init(jax.random.PRNGKey(0), x))
+            np.testing.assert_array_equal(self.variant(ours.apply)(params, x),
+                                          self.variant(ref.apply)(params, x))
+
+            def grads(net):
+                objective = lambda p, x: jnp.sum(jnp.sin(net.apply(p, x)))
+                return self.variant(jax.grad(objective, argnums=(0, 1)))(params, x)
+
+            got, want = grads(ours), grads(ref)
+            chex.assert_trees_all_close(got, want, rtol=1e-5, atol=1e-6)
+            assert float(jnp.max(jnp.abs(want[1]))) > 1e-2  # far from zero: not vacuous
 
 
 def test_linear_schedule():
