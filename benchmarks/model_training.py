@@ -21,8 +21,6 @@ up to whole chunks).
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import statistics
 import sys
@@ -30,6 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
 import inner_loop as il  # noqa: E402  (sets the CPU device count before jax starts)
+import json_report  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -126,12 +125,8 @@ def main(argv=None) -> dict:
               f"mean {epochs[name].mean():.2f} max {epochs[name].max()}", flush=True)
     plain = records["plain_vmap"]
     report = {
-        "benchmark": "model_training",
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0]),
-        "cpu_count": os.cpu_count(),
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "buffer_size": int(stats[0].step[0]),
         "variants": records,
         "speedup_best": {name: plain["best_s"] / r["best_s"] for name, r in records.items()},
@@ -148,10 +143,7 @@ def main(argv=None) -> dict:
     if report["steal_fraction_during_timing"] is not None:
         print(f"  CPU steal time during timing: "
               f"{100 * report['steal_fraction_during_timing']:.1f}% (noise from other VMs)")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out} ({report['total_s']:.0f}s)")
-    return report
+    return json_report.write(args.out, "model_training", args, **report)
 
 
 if __name__ == "__main__":

@@ -66,14 +66,14 @@ def _affine_draws(key, n):
     return a, c
 
 
-def _affine_permute(i, key, n, draws=None):
+def _affine_permute(i, n, draws):
     """A random bijection of [0, n): ``(a * i + c) mod n`` with ``a`` coprime to ``n``.
 
-    int32-exact for ``n <= 2**20`` (the product is split into 10-bit halves). ``draws``:
-    ``_affine_draws(key, n)`` computed once by a caller that applies the same bijection
-    many times (the PRNG is then not re-run per call; same result).
+    ``draws``: ``(a, c) = _affine_draws(key, n)``, drawn once by the caller, which applies
+    the same bijection in every minibatch step of an epoch. int32-exact for
+    ``n <= 2**20`` (the product is split into 10-bit halves).
     """
-    a, c = _affine_draws(key, n) if draws is None else draws
+    a, c = draws
     n = jnp.maximum(n, 1)
     hi, lo = i // 1024, i % 1024
     return (((a * hi) % n) * 1024 % n + a * lo % n + c) % n
@@ -291,7 +291,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
             params, opt_state = params_opt
             pos = (b * batch_size + jnp.arange(batch_size)) % jnp.maximum(num_train, 1)
             # ... re-shuffled each epoch by a random affine bijection of positions.
-            pos = _affine_permute(pos, epoch_key, num_train, epoch_bijection)
+            pos = _affine_permute(pos, num_train, epoch_bijection)
             rows = jnp.take(context.data, train_index(context.order[pos]), axis=0)
             grads = jax.grad(loss)(params, context.normalizer, replay.unpack(rows, obs_size))
             updates, opt_state = optimizer.update(grads, opt_state, params)
