@@ -237,7 +237,8 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
         """Empty D', then P model steps of rollouts of length K, one update after each.
 
         Returns ``(state, synthetic_updates)``: P if planning ran, else 0 (K = 0, or no
-        model yet because no phase has completed).
+        model yet because no phase has completed: then the agent is unchanged and D' is
+        left empty).
         """
         k = jnp.clip(jnp.asarray(rollout_length, jnp.int32), 0, max_k)
         # Branch on K alone: when the caller passes K unbatched, the cond survives vmap and
@@ -274,17 +275,22 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
                     synthetic, Transition(obs, action, reward, next_obs, terminal)
                 )
                 batch = replay.unpack(jnp.take(synthetic.data, batch_rows, axis=0), obs_size)
-                agent, _ = dqn.update(agent, batch, has_model)
+                agent, _ = dqn.update(agent, batch)
                 steps_in_rollout = steps_in_rollout + 1
                 restart = jnp.logical_or(steps_in_rollout >= k, terminal)
                 steps_in_rollout = jnp.where(restart, 0, steps_in_rollout)
                 return (agent, synthetic, next_obs, steps_in_rollout), None
 
-            carry = (agent, replay.clear(synthetic), jnp.zeros((obs_size,), jnp.float32),
-                     jnp.zeros((), jnp.int32))
+            empty = replay.clear(synthetic)
+            carry = (agent, empty, jnp.zeros((obs_size,), jnp.float32), jnp.zeros((), jnp.int32))
             draws = jax.vmap(step_draws)(jax.random.split(plan_key, P), jnp.arange(P))
-            (agent, synthetic, _, _), _ = jax.lax.scan(body, carry, draws)
-            return agent, synthetic
+            (new_agent, synthetic, _, _), _ = jax.lax.scan(body, carry, draws)
+            # No model yet (per run): discard what the untrained model's rollouts did.
+            # Masking once here rather than in each of the P updates gives the same
+            # result where there is a model and saves ~30 selects per step (~15% of a
+            # planning step under vmap: benchmarks/README.md).
+            keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(has_model, n, o), new, old)
+            return keep(new_agent, agent), keep(synthetic, empty)
 
         agent, synthetic = jax.lax.cond(
             k > 0, rollouts, lambda operand: operand, (state.agent, state.synthetic)

@@ -45,7 +45,8 @@ def test_rollout_k5_matches_stepping_the_model_by_hand(mountaincar):
         real=state.real.replace(data=state.real.data.at[0].set(row), size=jnp.int32(1)),
         phase=jnp.int32(1),  # pretend a phase has completed (a model exists)
     )
-    state, n = jax.jit(dyna.plan)(state, 5)
+    plan = jax.jit(dyna.plan)
+    state, n = plan(state, 5)
     assert int(n) == config.phase_steps
     got = replay.unpack(state.synthetic.data, env.observation_size)
     obs = start
@@ -64,6 +65,12 @@ def test_rollout_k5_matches_stepping_the_model_by_hand(mountaincar):
         obs = next_obs
         if steps == 5 or logit > 0:
             obs, steps = start, 0
+    # No model yet (phase 0): the agent (update count, Adam moments) is unchanged and D'
+    # is left empty, whatever the untrained model's rollouts did.
+    before = state.replace(phase=jnp.int32(0))
+    after, n = plan(before, 5)
+    assert int(n) == 0 and int(after.synthetic.size) == 0
+    chex.assert_trees_all_equal(after.agent, before.agent)
 
 
 def dyna_q(dyna, state, obs):
