@@ -287,8 +287,8 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
             (new_agent, synthetic, _, _), _ = jax.lax.scan(body, carry, draws)
             # No model yet (per run): discard what the untrained model's rollouts did.
             # Masking once here rather than in each of the P updates gives the same
-            # result where there is a model and saves ~30 selects per step (~15% of a
-            # planning step under vmap: benchmarks/README.md).
+            # result where there is a model (up to rounding) and saves ~30 selects per
+            # step (planning 1.11x under vmap: benchmarks/README.md).
             keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(has_model, n, o), new, old)
             return keep(new_agent, agent), keep(synthetic, empty)
 
