@@ -109,15 +109,7 @@ def main(argv=None) -> dict:
     for name, step_fn, init in update_cost.step_functions():
         call_args = (jax.vmap(init)(keys), jax.random.PRNGKey(1))
         fn = update_cost.looped(step_fn, args.steps, args.lanes)
-        t0 = time.perf_counter()
-        compiled = jax.jit(fn).lower(*call_args).compile()
-        compile_s = time.perf_counter() - t0
-        jax.block_until_ready(compiled(*call_args))
-        wall = float("inf")
-        for _ in range(3):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(*call_args))
-            wall = min(wall, time.perf_counter() - t0)
+        wall, compile_s, compiled = update_cost.time_it(fn, call_args, 3)
         rec = {"wall_us_per_step": wall / args.steps * 1e6,
                "wall_us_per_run_step": wall / args.steps / args.lanes * 1e6,
                "compile_s": compile_s, **op_profile(compiled, call_args, args.steps, args.top)}

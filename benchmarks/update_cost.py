@@ -81,7 +81,9 @@ def step_functions():
     return [("dqn_update", dqn_step, dqn.init), ("model_step", model_step, model.init)]
 
 
-def time_it(fn, args, repeats: int) -> tuple[float, float]:
+def time_it(fn, args, repeats: int):
+    """``(best seconds, compile seconds, compiled)`` of ``jit(fn)(*args)``: compiled apart,
+    one untimed warm-up call, then the best of ``repeats`` calls."""
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
@@ -91,7 +93,7 @@ def time_it(fn, args, repeats: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(*args))
         best = min(best, time.perf_counter() - t0)
-    return best, compile_s
+    return best, compile_s, compiled
 
 
 def main(argv=None) -> dict:
@@ -111,7 +113,7 @@ def main(argv=None) -> dict:
         rec = {"lanes": lanes}
         for name, step_fn, init in step_functions():
             states = jax.vmap(init)(keys)
-            best, compile_s = time_it(looped(step_fn, args.steps, lanes),
+            best, compile_s, _ = time_it(looped(step_fn, args.steps, lanes),
                                       (states, jax.random.PRNGKey(1)), args.repeats)
             rec[f"{name}_us_per_vmapped_step"] = best / args.steps * 1e6
             rec[f"{name}_us_per_run"] = best / args.steps / lanes * 1e6

@@ -15,7 +15,8 @@ Choices SPEC leaves open (also in docs/protocol.md):
 - An epoch is one pass over the training transitions in a fresh random order (the last
   minibatch wraps around): one random permutation per training (a sort of random keys),
   composed each epoch with a fresh random affine bijection ``j -> (a j + c) mod n``, so
-  each epoch has new minibatches without a sort per epoch (the sort was 30% of training). Training stops at the first epoch whose validation loss
+  each epoch has new minibatches without a sort per epoch (the sort was 30% of training).
+  Training stops at the first epoch whose validation loss
   (sum of the three losses) is higher than the previous epoch's (the first epoch is
   compared with the warm-started model's loss) and keeps the model from before that
   epoch; at most ``max_epochs`` epochs.
@@ -167,12 +168,12 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
     while more than ``full_width_above`` of the batch is still training: then the epoch
     runs on the whole batch at once (wide batched kernels cost less per run than 4-lane
     ones on large buffers: 0.24 vs 0.35 s per run-epoch at D = 140k, B = 32), as the
-    plain vmap does. ``full_width_above=1.0`` always compacts. Per run
-    it computes what a plain ``vmap`` (``compact_vmap=False``, which steps every run until
-    the slowest stops) computes, up to the rounding of batched kernels, which differs with
-    the number of runs sharing them. Under nested vmaps only the innermost uses the rule (and the
-    outer one batches its whole-batch-or-chunks `cond` into a select that runs both: nest
-    the batch axes into one instead).
+    plain vmap does. ``full_width_above=1.0`` always compacts. Per run it computes what a
+    plain ``vmap`` (``compact_vmap=False``, which steps every run until the slowest stops)
+    computes, up to the rounding of batched kernels, which differs with the number of runs
+    sharing them. Under nested vmaps only the innermost uses the rule (and the outer one
+    batches its whole-batch-or-chunks `cond` into a select that runs both: nest the batch
+    axes into one instead).
     """
     if compact_lanes < 1:
         raise ValueError(f"compact_lanes must be >= 1, got {compact_lanes}")
@@ -334,8 +335,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         epoch cost about the same per run at 4 lanes as at 16 at D = 40k, but 1.5x more
         at 4 lanes than at 32 at D = 140k (benchmarks/README.md), so while more than
         ``full_width_above`` of the runs train, the epoch runs on the whole batch
-        instead (stopped runs masked, as in the plain vmap). Per run the arithmetic is `train_one`'s (batched kernels may round
-        differently with the number of lanes).
+        instead (stopped runs masked, as in the plain vmap). Per run the arithmetic is
+        `train_one`'s (batched kernels may round differently with the number of lanes).
         """
         args = jax.tree.map(
             lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
@@ -346,8 +347,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         num_slots = -(-axis_size // lanes) * lanes
         vmapped_epoch = jax.vmap(_epoch)
 
-        def epoch_of_active(carry):
-            active = jax.vmap(_training)(carry)
+        def epoch_of_active(carry, active):
             # Runs still training first (stable order); padding slots hold `axis_size`.
             order = jnp.argsort(~active, stable=True).astype(jnp.int32)
             order = jnp.concatenate(
@@ -365,9 +365,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
             num_chunks = (jnp.sum(active) + lanes - 1) // lanes
             return jax.lax.fori_loop(0, num_chunks, chunk, carry)
 
-        def epoch_of_all(carry):
+        def epoch_of_all(carry, active):
             # The whole batch at once (plain-vmap style); stopped runs keep their state.
-            active = jax.vmap(_training)(carry)
             new = vmapped_epoch(context, carry)
             keep = lambda n, o: jnp.where(active.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
             return jax.tree.map(keep, new, carry)
@@ -375,7 +374,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         def epoch(carry):
             active = jax.vmap(_training)(carry)
             wide = jnp.sum(active) > full_width_above * axis_size
-            return jax.lax.cond(wide, epoch_of_all, epoch_of_active, carry)
+            return jax.lax.cond(wide, epoch_of_all, epoch_of_active, carry, active)
 
         carry = jax.lax.while_loop(lambda c: jnp.any(jax.vmap(_training)(c)), epoch, carry)
         out = jax.vmap(_finish)(context, carry, initial_loss)
