@@ -94,6 +94,17 @@ def op_profile(compiled, args, steps: int, top: int) -> dict:
     }
 
 
+def print_profile(rec: dict, top: int = 8) -> None:
+    """Print an `op_profile` summary: ops and traced time per step, categories, top ops."""
+    print(f"  {rec['ops_per_step']:.0f} ops per step, traced {rec['traced_us_per_step']:.0f} us")
+    for cat, c in rec["categories"].items():
+        print(f"  {cat:14s} {c['us_per_step']:8.1f} us/step {c['ops_per_step']:7.1f} ops "
+              f"{c['us_per_op']:7.2f} us/op")
+    for op in rec["top_ops"][:top]:
+        print(f"    {op['us_per_step']:7.1f} us  {op['op']:26s} {op['shape']:24s} "
+              f"{op['jax_op'][-60:]}")
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -115,14 +126,8 @@ def main(argv=None) -> dict:
                "compile_s": compile_s, **op_profile(compiled, call_args, args.steps, args.top)}
         results[name] = rec
         print(f"\n{name}, B={args.lanes}: {rec['wall_us_per_step']:.0f} us per vmapped step "
-              f"({rec['wall_us_per_run_step']:.1f} per run), {rec['ops_per_step']:.0f} ops "
-              f"per step, traced {rec['traced_us_per_step']:.0f} us")
-        for cat, c in rec["categories"].items():
-            print(f"  {cat:14s} {c['us_per_step']:8.1f} us/step {c['ops_per_step']:7.1f} ops "
-                  f"{c['us_per_op']:7.2f} us/op")
-        for op in rec["top_ops"][:8]:
-            print(f"    {op['us_per_step']:7.1f} us  {op['op']:26s} {op['shape']:24s} "
-                  f"{op['jax_op'][-60:]}")
+              f"({rec['wall_us_per_run_step']:.1f} per run)")
+        print_profile(rec)
     return json_report.write(args.out, "profile_step", args, jax_version=jax.__version__,
                              device=str(jax.devices()[0]),
                              xla_flags=os.environ.get("XLA_FLAGS", ""), results=results)
