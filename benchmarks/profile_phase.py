@@ -59,16 +59,14 @@ def main(argv=None) -> dict:
     dyna = make_dyna(env, config)
     state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(
         jax.random.split(jax.random.PRNGKey(0), args.lanes), params)
-    phase = jax.jit(jax.vmap(dyna.run_phase, in_axes=(0, None)))
+    # K traced: the one compiled phase program fills the batch and is then profiled.
+    phase = jax.jit(jax.vmap(dyna.run_phase, in_axes=(0, None))).lower(state, 0).compile()
     for _ in range(args.fill_phases):
         state, _ = phase(state, 0)
-    programs = {
-        "plan": (jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))), (state, args.k)),
-        "run_phase_k0": (phase, (state, 0)),
-    }
+    plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(state, args.k).compile()
+    programs = {"plan": (plan, (state, args.k)), "run_phase_k0": (phase, (state, 0))}
     results = {}
-    for name, (fn, call_args) in programs.items():
-        compiled = fn.lower(*call_args).compile()
+    for name, (compiled, call_args) in programs.items():
         jax.block_until_ready(compiled(*call_args))  # warm-up
         rec = op_profile(compiled, call_args, args.phase_steps, args.top)
         rec["traced_us_per_run_step"] = rec["traced_us_per_step"] / args.lanes
