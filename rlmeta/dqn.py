@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from rlmeta import tree
 from rlmeta.buffer import Transition
 from rlmeta.networks import MLP
 
@@ -146,12 +147,10 @@ def make_dqn(config: DQNConfig, obs_size: int, num_actions: int) -> DQN:
         params = optax.apply_updates(state.params, updates)
         num_updates = state.num_updates + 1
         copy = num_updates % config.target_update_period == 0
-        target_params = jax.tree.map(
-            lambda p, t: jnp.where(copy, p, t), params, state.target_params
-        )
+        target_params = tree.select(copy, params, state.target_params)
         new = DQNState(params, target_params, opt_state, num_updates)
         active = jnp.asarray(active)
-        new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, state)
+        new = tree.select(active, new, state)
         return new, jnp.where(active, value, 0.0)
 
     return DQN(init=init, q_values=q_values, act=act, update=update, loss=loss)

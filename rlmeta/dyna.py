@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import (
     DQNConfig,
@@ -289,8 +290,8 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
             # Masking once here rather than in each of the P updates gives the same
             # result where there is a model (up to rounding) and saves ~30 selects per
             # step (planning 1.11x under vmap: benchmarks/README.md).
-            keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(has_model, n, o), new, old)
-            return keep(new_agent, agent), keep(synthetic, empty)
+            return (tree.select(has_model, new_agent, agent),
+                    tree.select(has_model, synthetic, empty))
 
         agent, synthetic = jax.lax.cond(
             k > 0, rollouts, lambda operand: operand, (state.agent, state.synthetic)

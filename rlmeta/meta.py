@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
 from rlmeta.dyna import Dyna, PhaseStats
@@ -226,8 +227,8 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         period = config.target_copy_episodes
         copy = jnp.logical_and(learn_flag, episodes // period > meta.episodes // period)
         agent = meta.agent
-        meta = meta.replace(agent=agent.replace(target_params=jax.tree.map(
-            lambda p, t: jnp.where(copy, p, t), agent.params, agent.target_params)))
+        meta = meta.replace(agent=agent.replace(
+            target_params=tree.select(copy, agent.params, agent.target_params)))
         meta = meta.replace(episodes=episodes)
         swap = lambda x: jnp.swapaxes(x, 0, 1)
         result = MetaEpisodes(

@@ -38,6 +38,7 @@ import optax
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import tree
 from rlmeta.buffer import Transition
 from rlmeta.networks import MLP
 
@@ -304,10 +305,9 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
         )
         val = _validation_loss(context, new_params)
         rose = val > carry.best
-        keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(rose, o, n), new, old)
         return _TrainCarry(
-            keep(new_params, carry.params),
-            keep(new_opt, carry.opt_state),
+            tree.select(rose, carry.params, new_params),
+            tree.select(rose, carry.opt_state, new_opt),
             jnp.where(rose, carry.best, val),
             carry.epochs + jnp.where(rose, 0, 1),
             rose,
@@ -356,7 +356,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
             def chunk(c, carry):
                 idx = jax.lax.dynamic_slice_in_dim(order, c * lanes, lanes)  # [lanes] run ids
                 src = jnp.minimum(idx, axis_size - 1)
-                take = lambda tree: jax.tree.map(lambda x: x[src], tree)
+                take = lambda t: jax.tree.map(lambda x: x[src], t)
                 new = vmapped_epoch(take(context), take(carry))
                 # Padding slots and stopped runs write out of range: dropped.
                 dst = jnp.where(jnp.logical_and(idx < axis_size, active[src]), idx, axis_size)
@@ -367,9 +367,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
 
         def epoch_of_all(carry, active):
             # The whole batch at once (plain-vmap style); stopped runs keep their state.
-            new = vmapped_epoch(context, carry)
-            keep = lambda n, o: jnp.where(active.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)
-            return jax.tree.map(keep, new, carry)
+            return tree.select(active, vmapped_epoch(context, carry), carry)
 
         def epoch(carry):
             active = jax.vmap(_training)(carry)
