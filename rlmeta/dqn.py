@@ -42,10 +42,16 @@ class DQNConfig:
     loss: str = "huber"
 
     def __post_init__(self):
-        if self.loss not in ("huber", "mse"):
-            raise ValueError(f"loss must be 'huber' or 'mse', got {self.loss!r}")
-        if self.batch_size <= 0 or self.target_update_period <= 0:
-            raise ValueError("batch_size and target_update_period must be positive")
+        from rlmeta import config_checks as cc
+
+        # learning_rate 0 is allowed here (a frozen network: tests use one); a study
+        # refuses it (experiments.run.validate).
+        cc.check_sizes("dqn.hidden_sizes", self.hidden_sizes)
+        cc.check_range("dqn.learning_rate", self.learning_rate, 0)
+        cc.check_count("dqn.batch_size", self.batch_size)
+        cc.check_discount("dqn.discount", self.discount)
+        cc.check_count("dqn.target_update_period", self.target_update_period)
+        cc.check_choice("dqn.loss", self.loss, ("huber", "mse"))
 
 
 @struct.dataclass

@@ -86,21 +86,23 @@ class DynaConfig:
     final_eval_episodes: int = 100
 
     def __post_init__(self):
-        if self.total_steps <= 0 or self.phase_steps <= 0:
-            raise ValueError(
-                f"total_steps and phase_steps must be positive, got "
-                f"{self.total_steps} and {self.phase_steps}"
-            )
+        from rlmeta import config_checks as cc
+
+        cc.check_count("dyna.total_steps", self.total_steps)
+        cc.check_count("dyna.phase_steps", self.phase_steps)
         if self.total_steps % self.phase_steps:
             raise ValueError(
-                f"phase_steps ({self.phase_steps}) must divide total_steps ({self.total_steps})"
+                f"dyna.phase_steps ({self.phase_steps}) must divide dyna.total_steps "
+                f"({self.total_steps})"
             )
-        if not 0 <= self.max_rollout_length <= 64:
-            raise ValueError(f"max_rollout_length must be in [0, 64], got {self.max_rollout_length}")
-        if self.max_episodes_per_phase < 1 or self.final_eval_episodes < 1:
-            raise ValueError("max_episodes_per_phase and final_eval_episodes must be >= 1")
-        if self.curve_eval_episodes < 0 or self.epsilon_decay_steps <= 0:
-            raise ValueError("curve_eval_episodes must be >= 0, epsilon_decay_steps > 0")
+        cc.check_count("dyna.max_rollout_length", self.max_rollout_length, 0, 64)
+        for name in ("epsilon_start", "epsilon_end", "rollout_epsilon"):
+            cc.check_probability(f"dyna.{name}", getattr(self, name))
+        cc.check_count("dyna.epsilon_decay_begin", self.epsilon_decay_begin, 0)
+        cc.check_count("dyna.epsilon_decay_steps", self.epsilon_decay_steps)
+        cc.check_count("dyna.max_episodes_per_phase", self.max_episodes_per_phase)
+        cc.check_count("dyna.curve_eval_episodes", self.curve_eval_episodes, 0)
+        cc.check_count("dyna.final_eval_episodes", self.final_eval_episodes)
 
     @property
     def num_phases(self) -> int:

@@ -89,10 +89,18 @@ class MetaConfig:
     replay_capacity: int = 2000 * 15
 
     def __post_init__(self):
-        if self.batch_size < 1 or self.updates_per_transition < 0:
-            raise ValueError("batch_size must be >= 1 and updates_per_transition >= 0")
-        if self.target_copy_episodes < 1 or self.replay_capacity < 1:
-            raise ValueError("target_copy_episodes and replay_capacity must be >= 1")
+        from rlmeta import config_checks as cc
+
+        # replay_capacity against the study's budget: experiments.run.validate.
+        cc.check_count("meta.updates_per_transition", self.updates_per_transition, 0)
+        cc.check_count("meta.target_copy_episodes", self.target_copy_episodes)
+        cc.check_probability("meta.epsilon_start", self.epsilon_start)
+        cc.check_probability("meta.epsilon_end", self.epsilon_end)
+        cc.check_count("meta.epsilon_decay_begin", self.epsilon_decay_begin, 0)
+        cc.check_count("meta.epsilon_decay_episodes", self.epsilon_decay_episodes)
+        cc.check_count("meta.batch_size", self.batch_size)
+        cc.check_positive("meta.reward_scale", self.reward_scale)
+        cc.check_count("meta.replay_capacity", self.replay_capacity)
 
     def epsilon(self, episodes_done):
         """Exploration epsilon for a batch that starts after ``episodes_done`` episodes."""

@@ -102,8 +102,13 @@ class ModelConfig:
     validation_chunk: int = 1000
 
     def __post_init__(self):
-        if self.max_epochs < 1 or self.batch_size < 1 or self.validation_chunk < 1:
-            raise ValueError("max_epochs, batch_size and validation_chunk must be >= 1")
+        from rlmeta import config_checks as cc
+
+        for name in ("delta_hidden", "terminal_hidden", "reward_hidden"):
+            cc.check_sizes(f"model.{name}", getattr(self, name))
+        cc.check_positive("model.learning_rate", self.learning_rate)
+        for name in ("batch_size", "max_epochs", "validation_chunk"):
+            cc.check_count(f"model.{name}", getattr(self, name))
 
 
 @struct.dataclass
