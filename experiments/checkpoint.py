@@ -24,15 +24,29 @@ class CheckpointError(RuntimeError):
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (write, fsync, rename, fsync dir)."""
+    """Write ``data`` to ``path`` atomically (write, fsync, rename, fsync dir).
+
+    If writing fails (no space left, an I/O error) the temporary file is removed, ``path``
+    keeps its previous content, and an OSError (same errno) is raised whose message names
+    ``path`` and says so.
+    """
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        state = "is unchanged" if os.path.exists(path) else "was not created"
+        raise OSError(e.errno, f"cannot write {path} ({e.strerror or e}); the file {state}"
+                      ) from e
     fd = os.open(directory, os.O_RDONLY)
     try:
         os.fsync(fd)

@@ -11,6 +11,12 @@ batches of B inner runs), ``evaluate`` (each approach: 100 inner runs on ``paper
 checkpoints after every batch (atomic write) and rerunning the same command resumes
 where it stopped, with exactly the results of an uninterrupted run. A preset is only a
 set of defaults: every field can be overridden (``--dyna.total-steps 30000``).
+
+Every option is range-checked before anything is written (exit 2). One process at a
+time works on a results directory (``<out>/.lock``), and a study is resumed only under
+the code that started it unless ``--allow-code-change`` (docs/studies.md).
+Exit status: 0 done, 2 bad input / output directory / lock / code change, 3 a checkpoint
+that cannot be trusted or written (no space left), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -75,11 +81,26 @@ class StudyConfig:
     """The inner Dyna-DQN run."""
     meta: MetaConfig = MetaConfig()
     """The metareasoner."""
+    allow_code_change: bool = False
+    """Resume a study although rlmeta/, experiments/ or jax changed since it started; the
+    change is recorded in its config.json (docs/studies.md)."""
+
+    def __post_init__(self):
+        from rlmeta import config_checks as cc
+
+        for name in ("meta_episodes", "eval_runs", "eval_batch_size", "num_processes"):
+            cc.check_count(name, getattr(self, name))
+        cc.check_count("process_id", self.process_id, 0)
+        cc.check_count("seed", self.seed, 0, MAX_SEED)
+        validate(self)
 
 
 # Fields that do not change results: a resumed command may differ in these.
 _NOT_IDENTITY = ("out", "stage", "progress", "coordinator_address", "num_processes",
-                 "process_id")
+                 "process_id", "allow_code_change")
+# Evaluation keys use seed + study.EVAL_SEED_OFFSET (1_000_003), and jax.random.PRNGKey
+# keeps 32 bits of a seed: larger seeds would repeat smaller ones.
+MAX_SEED = 2**32 - 1 - 1_000_003
 
 
 def preset_config(env: str, preset: str) -> StudyConfig:
@@ -124,9 +145,17 @@ def _prescan(argv, flag, valid, default):
 
 
 def validate(config: StudyConfig) -> None:
-    """Raise ValueError (one line) for a config no study can run."""
-    if config.meta_episodes < 1 or config.eval_runs < 1 or config.eval_batch_size < 1:
-        raise ValueError("meta-episodes, eval-runs and eval-batch-size must be positive")
+    """Raise ValueError (one line) for a config no study can run.
+
+    The checks that involve several fields or only matter for a study (each field's own
+    range is checked by its dataclass's ``__post_init__``). `StudyConfig.__post_init__`
+    calls it, so no invalid StudyConfig can be built.
+    """
+    from rlmeta import config_checks as cc
+
+    # A learning rate of 0 is a valid DQNConfig (a frozen network) but learns nothing.
+    cc.check_positive("dyna.dqn.learning_rate", config.dyna.dqn.learning_rate)
+    cc.check_positive("meta.dqn.learning_rate", config.meta.dqn.learning_rate)
     if config.meta_episodes % config.meta.batch_size:
         raise ValueError(f"meta-episodes ({config.meta_episodes}) must be a multiple of "
                          f"meta.batch-size ({config.meta.batch_size})")
@@ -145,6 +174,13 @@ def validate(config: StudyConfig) -> None:
         if size % config.num_processes:
             raise ValueError(f"{name} ({size}) must be a multiple of num-processes "
                              f"({config.num_processes}): every process runs a part of a batch")
+    # The metareasoner keeps every meta-transition (one per decision) of its training.
+    needed = config.meta_episodes * config.dyna.num_phases
+    if config.meta.replay_capacity < needed:
+        raise ValueError(
+            f"meta.replay_capacity ({config.meta.replay_capacity}) must hold every "
+            f"meta-transition: >= meta_episodes x dyna.num_phases = {config.meta_episodes} "
+            f"x {config.dyna.num_phases} = {needed} (--meta.replay-capacity {needed})")
 
 
 def identity(config: StudyConfig) -> dict:
@@ -155,51 +191,266 @@ def identity(config: StudyConfig) -> dict:
     return json.loads(json.dumps(d))
 
 
-def parse(argv) -> StudyConfig:
-    """argv -> validated StudyConfig (ValueError / SystemExit on bad input)."""
+class _Rejected(Exception):
+    """A config dataclass refused its values while tyro built it (carries the message)."""
+
+
+def _cli(argv, default):
+    """``tyro.cli`` where a ValueError of a ``__post_init__`` becomes `_Rejected`.
+
+    tyro prints such errors in a box and exits; its parse-error hook (tyro._errors,
+    private, present in tyro 1.0) lets us report them as one line instead. Without the
+    hook tyro's box is printed (still exit 2).
+    """
     import tyro
 
+    try:
+        from tyro import _errors
+
+        on_parse_error, failure = _errors.on_parse_error, _errors.InstantiationFailure
+    except (ImportError, AttributeError):  # another tyro: its own error box
+        return tyro.cli(StudyConfig, default=default, args=argv, description=__doc__)
+
+    def hook(event):
+        if isinstance(event, failure):
+            raise _Rejected(event.message)
+
+    with on_parse_error(hook):
+        return tyro.cli(StudyConfig, default=default, args=argv, description=__doc__)
+
+
+def _qualify(message: str, argv) -> str:
+    """``dqn.learning_rate must ...`` -> ``dyna.dqn.learning_rate must ...`` when exactly
+    one option in argv sets a field of that name (a config does not know where it sits)."""
+    name = message.split(" ", 1)[0]
+    if "." not in name:
+        return message
+    options = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}
+    matches = sorted(o for o in options if o.endswith("." + name))
+    return matches[0] + message[len(name):] if len(matches) == 1 else message
+
+
+def parse(argv) -> StudyConfig:
+    """argv -> validated StudyConfig (ValueError / SystemExit on bad input)."""
     env = _prescan(argv, "env", ENVS, "acrobot")
     preset = _prescan(argv, "preset", PRESETS, "paper")
-    config = tyro.cli(StudyConfig, default=preset_config(env, preset), args=argv,
-                      description=__doc__)
+    try:
+        config = _cli(argv, preset_config(env, preset))
+    except _Rejected as e:
+        raise ValueError(_qualify(str(e), argv)) from None
     validate(config)
     return config
 
 
 def output_dir(config: StudyConfig) -> str:
+    """The results directory: ``--out``, or ``runs/<env>-<preset>``."""
     return config.out or os.path.join("runs", f"{config.env}-{config.preset}")
 
 
-def _git_commit() -> str | None:
+def _git(*args) -> str | None:
     try:
         here = os.path.dirname(os.path.abspath(__file__))
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+        return subprocess.run(["git", *args], cwd=here, capture_output=True,
                               text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
 
 
+def _git_commit() -> str | None:
+    return _git("rev-parse", "HEAD")
+
+
+def _git_clean_at(commit: str) -> bool:
+    """Whether HEAD is ``commit`` and the fingerprinted sources have no local changes."""
+    if not commit or _git_commit() != commit:
+        return False
+    from experiments import fingerprint
+
+    status = _git("status", "--porcelain", "--", *fingerprint.SOURCE_DIRS)
+    if status is None:
+        return False
+    dirty = [line[3:] for line in status.splitlines() if line[3:].endswith(".py")]
+    return not [p for p in dirty if p not in fingerprint.EXCLUDED]
+
+
+# What an output directory may hold besides a study (created by this program).
+_TOLERATED = (".lock",)
+
+
+def check_output_path(out: str) -> None:
+    """Create ``out`` if needed; ValueError (one line) if it cannot hold a study.
+
+    Refused: an existing non-directory, a path that cannot be created, a non-empty
+    directory without a study's ``config.json`` (only ``.lock`` is tolerated there).
+    An unwritable directory is found when the lock is taken (`experiments.lock`).
+    """
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out} exists and is not a directory")
+    if os.path.isdir(out):
+        try:
+            names = os.listdir(out)
+        except OSError as e:
+            raise ValueError(f"cannot read --out {out}: {e.strerror or e}") from None
+        if "config.json" not in names and set(names) - set(_TOLERATED):
+            raise ValueError(f"{out} is not empty and holds no study; use another --out")
+        return
+    try:
+        os.makedirs(out)
+    except OSError as e:
+        raise ValueError(f"cannot create --out {out}: {e.strerror or e}") from None
+
+
+def _default(field: dataclasses.Field):
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return dataclasses.MISSING
+
+
+def _json(value):
+    if dataclasses.is_dataclass(value):
+        value = dataclasses.asdict(value)
+    return json.loads(json.dumps(value))
+
+
+def identity_differences(recorded: dict, config, prefix: str = "") -> list[str]:
+    """Dotted names of the identity fields where ``config`` differs from ``recorded``.
+
+    ``recorded`` is a study's saved `identity`. A field *absent* from it (a field added
+    to a config dataclass after the study was recorded, such as a new nested config)
+    matches when ``config`` holds that field's default (the dataclass field default; for
+    a nested dataclass the whole default instance), since the study was computed by code
+    that behaved as that default does. A recorded field the dataclass no longer has is a
+    difference. Nested configs are compared field by field.
+    """
+    differences, names = [], set()
+    for field in dataclasses.fields(config):
+        if not prefix and field.name in _NOT_IDENTITY:
+            continue
+        names.add(field.name)
+        value, path = getattr(config, field.name), prefix + field.name
+        if field.name not in recorded:
+            default = _default(field)
+            if default is dataclasses.MISSING or _json(default) != _json(value):
+                differences.append(path)
+        elif dataclasses.is_dataclass(value) and isinstance(recorded[field.name], dict):
+            differences += identity_differences(recorded[field.name], value, path + ".")
+        elif recorded[field.name] != _json(value):
+            differences.append(path)
+    return differences + [prefix + k for k in recorded if k not in names]
+
+
+def pending_work(config: StudyConfig, out: str) -> str | None:
+    """The first batch this command's stages would compute in ``out``, or None.
+
+    Read from the checkpoints: training is finished when its ``next_batch`` reaches
+    ``meta_episodes / meta.batch_size`` (or META is not scored), evaluation when every
+    approach has ``eval_runs`` scores. E.g. ``"train batch 55/200"``; a checkpoint that
+    cannot be read counts as pending.
+    """
+    from experiments import checkpoint, study
+
+    if config.stage in ("all", "train") and "META" in config.approaches:
+        num_batches = config.meta_episodes // config.meta.batch_size
+        path = os.path.join(out, study.TRAIN_CKPT)
+        try:
+            done = int(checkpoint.load(path)["next_batch"]) if os.path.exists(path) else 0
+        except (checkpoint.CheckpointError, OSError, KeyError, TypeError, ValueError):
+            return f"train (checkpoint {path} unreadable)"
+        if done < num_batches:
+            return f"train batch {done}/{num_batches}"
+    if config.stage in ("all", "evaluate"):
+        import numpy as np
+
+        num_batches = config.eval_runs // config.eval_batch_size
+        path = os.path.join(out, study.EVAL_CKPT)
+        try:
+            results = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+            for approach in config.approaches:
+                scores = results.get(approach, {}).get("score", [])
+                done = len(np.asarray(scores)) // config.eval_batch_size
+                if done < num_batches:
+                    return f"evaluate {approach} batch {done}/{num_batches}"
+        except (checkpoint.CheckpointError, OSError, KeyError, TypeError, ValueError,
+                AttributeError):
+            return f"evaluate (checkpoint {path} unreadable)"
+    return None
+
+
+def _short(items, limit=6) -> str:
+    return ", ".join(items[:limit]) + (f" and {len(items) - limit} more"
+                                        if len(items) > limit else "")
+
+
+def check_code(config: StudyConfig, out: str, record: dict) -> bool:
+    """Compare the study's recorded code fingerprint with this code's (see docs/studies.md).
+
+    Updates ``record`` (the loaded config.json) in place and returns whether it changed
+    (then the caller writes it). ValueError if this command would compute a batch under
+    code other than the study's and ``--allow-code-change`` is not given.
+    """
+    from experiments import fingerprint
+
+    now = fingerprint.code_fingerprint()
+    old = record.get("code_fingerprint")
+    if old is not None and old.get("sha256") == now["sha256"]:
+        return False
+    pending = pending_work(config, out)
+    if pending is None:
+        return False  # nothing computed by this command: reporting is code-independent
+    if old is None:
+        commit = record.get("git_commit")
+        if _git_clean_at(commit):
+            record["code_fingerprint"] = now  # legacy record, same commit: record in place
+            return True
+        changed = [f"unknown: config.json predates code fingerprints (git_commit "
+                   f"{commit or 'not recorded'}, this checkout {_git_commit() or 'unknown'})"]
+    else:
+        changed = fingerprint.changes(old, now)
+    if not config.allow_code_change:
+        raise ValueError(
+            f"{out} was computed by other code ({_short(changed)}) and {pending} is still "
+            "to compute: resuming would mix two programs' results; run it with the code "
+            "that started it, or pass --allow-code-change (recorded in its config.json)")
+    record.setdefault("code_changes", []).append({
+        "batch": pending, "fingerprint": now["sha256"], "changed": changed,
+        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    record["code_fingerprint"] = now
+    print(f"note: --allow-code-change: continuing {out} at {pending} under changed code "
+          f"({_short(changed)}); recorded in its config.json", file=sys.stderr)
+    return True
+
+
 def prepare_output(config: StudyConfig) -> str:
-    """Check ``out`` holds this study (or nothing), then record the study there."""
-    from experiments import checkpoint
+    """Check ``out`` holds this study (or nothing), then record the study there.
+
+    A new study's ``config.json`` gets its identity, package versions, git commit and
+    code fingerprint. An existing one must have the same identity (`identity_differences`)
+    and pass `check_code`. ValueError (one line) if not; OSError if it cannot be written.
+    The caller holds the directory's lock (`experiments.lock`).
+    """
+    from experiments import checkpoint, fingerprint
 
     out = output_dir(config)
+    check_output_path(out)
     path = os.path.join(out, "config.json")
     if os.path.exists(path):
         try:
             with open(path) as f:
-                old = json.load(f)["study"]
-        except (OSError, ValueError, KeyError) as e:
+                record = json.load(f)
+            old = record["study"]
+            if not isinstance(old, dict):
+                raise ValueError("its 'study' is not an object")
+        except (OSError, ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{path} is unreadable ({e}); use another --out") from None
-        new = identity(config)
-        if old != new:
-            diff = [k for k in new if old.get(k) != new[k]]
-            raise ValueError(f"{out} holds a different study (differs in: {', '.join(diff)}); "
+        diff = identity_differences(old, config)
+        if diff:
+            raise ValueError(f"{out} holds a different study (differs in: {_short(diff)}); "
                              "use another --out or the same options")
+        if check_code(config, out, record):
+            checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
         return out
-    elif os.path.isdir(out) and os.listdir(out):
-        raise ValueError(f"{out} is not empty and holds no study; use another --out")
     import flax
     import jax
     import optax
@@ -209,30 +460,69 @@ def prepare_output(config: StudyConfig) -> str:
         "versions": {"jax": jax.__version__, "flax": flax.__version__,
                      "optax": optax.__version__, "python": sys.version.split()[0]},
         "git_commit": _git_commit(),
+        "code_fingerprint": fingerprint.code_fingerprint(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
     return out
 
 
+def _error_text(e: BaseException) -> str:
+    """One line for an error (an OSError's strerror already names its file)."""
+    text = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+    if isinstance(e, OSError) and e.filename and e.filename not in text:
+        text = f"{e.filename}: {text}"
+    return " ".join(text.split())
+
+
+def _take_lock(config: StudyConfig):
+    """Check the output path and lock it (process 0 only): the held `StudyLock`."""
+    from experiments.lock import StudyLock
+
+    out = output_dir(config)
+    check_output_path(out)
+    try:
+        return StudyLock(out).acquire()
+    except OSError as e:
+        raise ValueError(f"cannot write to --out {out}: {_error_text(e)}") from None
+
+
 def main(argv=None) -> int:
+    """The CLI: parse, check and lock the output directory, run the stages; exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         config = parse(argv)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_error_text(e)}", file=sys.stderr)
         return 2
     if config.num_processes > 1:
         from rlmeta.parallel import initialize_distributed
 
         initialize_distributed(config.coordinator_address, config.num_processes,
                                config.process_id)
+    locks = []  # the held StudyLock, released however the run ends (Ctrl-C included)
     try:
-        # Process 0 checks and records the output directory; the others learn the outcome.
-        out = prepare_output(config) if config.process_id == 0 else output_dir(config)
-        error = None
+        return _run(config, locks)
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def _run(config: StudyConfig, locks: list) -> int:
+    """`main` after parsing: the output directory (lock appended to ``locks``), stages."""
+    out, error, code = None, None, 2
+    try:
+        # Process 0 checks, locks and records the output directory; the others learn the
+        # outcome.
+        if config.process_id == 0:
+            locks.append(_take_lock(config))
+            out = prepare_output(config)
+        else:
+            out = output_dir(config)
     except ValueError as e:
-        out, error = None, str(e)
+        error = _error_text(e)
+    except OSError as e:  # config.json could not be written (no space left)
+        error, code = _error_text(e), 3
     if config.num_processes > 1:
         import numpy as np
         from jax.experimental import multihost_utils
@@ -241,7 +531,7 @@ def main(argv=None) -> int:
         error = error or ("process 0 rejected the output directory" if failed else None)
     if error:
         print(f"error: {error}", file=sys.stderr)
-        return 2
+        return code
     from experiments import study
     from experiments.checkpoint import CheckpointError
 
@@ -252,8 +542,8 @@ def main(argv=None) -> int:
             study.evaluate(config, out)
         if config.stage in ("all", "report") and config.process_id == 0:
             study.report(config, out)
-    except CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (CheckpointError, OSError) as e:  # untrusted checkpoint, no space left, ...
+        print(f"error: {_error_text(e)}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
         print("\ninterrupted: everything up to the last finished batch is saved; "
