@@ -1,0 +1,512 @@
+"""Bad input and faults (issue 15): every config field range-checked, output-path errors,
+no space left while checkpointing, one process per study directory, code fingerprint.
+
+All in-process and before any jit compile: the study stages are replaced by stubs where a
+command would reach them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments import checkpoint, fingerprint, run, study
+from experiments.lock import LOCK_NAME, LockedError, StudyLock
+
+SMOKE = ["--env", "mountaincar", "--preset", "smoke", "--no-progress"]
+
+
+# ---------------------------------------------------------------- config checks
+
+
+def _numeric_fields(obj, prefix=""):
+    """(dotted path, current value) of every numeric field, recursing into configs."""
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        path = prefix + field.name
+        if dataclasses.is_dataclass(value):
+            yield from _numeric_fields(value, path + ".")
+        elif isinstance(value, bool) or value is None or isinstance(value, str):
+            continue
+        elif isinstance(value, (int, float)):
+            yield path, value
+        elif isinstance(value, tuple) and value and all(isinstance(v, int) for v in value):
+            yield path, value  # hidden sizes
+
+
+def _leaf_fields(obj, prefix=""):
+    """Dotted path of every field that is not itself a config."""
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        if dataclasses.is_dataclass(value):
+            yield from _leaf_fields(value, prefix + field.name + ".")
+        else:
+            yield prefix + field.name
+
+
+# The fields that are not numbers (choices, flags, names), by their last component;
+# a field of a new kind fails the walk below until it is listed here or walked.
+NOT_NUMERIC = {"env", "preset", "out", "stage", "approaches", "progress",
+               "coordinator_address", "allow_code_change", "loss"}
+
+
+def _replace(obj, path, value):
+    """``obj`` with the field at dotted ``path`` set to ``value``, rebuilt bottom-up (so
+    every enclosing config's ``__post_init__`` runs too)."""
+    head, _, rest = path.partition(".")
+    new = _replace(getattr(obj, head), rest, value) if rest else value
+    return dataclasses.replace(obj, **{head: new})
+
+
+def _generic_bad(value):
+    if isinstance(value, tuple):
+        return [(0,), (value[0], -3)]
+    if isinstance(value, int):
+        return [-1, 1.5]  # every count is >= 0; a count must be an integer
+    return [math.nan, math.inf, -1.0]
+
+
+# Bad values a generic one does not reach (upper bounds, zero where zero is invalid).
+SPECIFIC_BAD = {
+    "seed": [run.MAX_SEED + 1, 2**32],
+    "meta_episodes": [0, 3], "eval_runs": [0, 3], "eval_batch_size": [0, 4],
+    "num_processes": [0, 2], "process_id": [1],
+    "dyna.total_steps": [0, 601], "dyna.phase_steps": [0, 7, 1200],
+    "dyna.max_rollout_length": [65],
+    "dyna.epsilon_start": [1.5], "dyna.epsilon_end": [1.01], "dyna.rollout_epsilon": [2.0],
+    "dyna.epsilon_decay_steps": [0], "dyna.max_episodes_per_phase": [0],
+    "dyna.final_eval_episodes": [0],
+    "dyna.dqn.learning_rate": [0.0], "dyna.dqn.discount": [0.0, 1.5],
+    "dyna.dqn.batch_size": [0], "dyna.dqn.target_update_period": [0],
+    "dyna.model.learning_rate": [0.0], "dyna.model.batch_size": [0],
+    "dyna.model.max_epochs": [0], "dyna.model.validation_chunk": [0],
+    "dyna.model.delta_hidden": [(32, 0)],
+    "meta.dqn.learning_rate": [0.0], "meta.dqn.discount": [1.0001],
+    "meta.epsilon_start": [1.5], "meta.epsilon_end": [7.0],
+    "meta.epsilon_decay_episodes": [0], "meta.target_copy_episodes": [0],
+    "meta.batch_size": [0, 3], "meta.reward_scale": [0.0],
+    "meta.replay_capacity": [0, 11],
+}
+
+
+def test_every_numeric_field_rejects_bad_values():
+    base = run.preset_config("mountaincar", "smoke")
+    fields = dict(_numeric_fields(base))
+    # The walk sees every field: numbers, or a known non-numeric kind.
+    others = {p for p in _leaf_fields(base) if p not in fields}
+    assert {p.rsplit(".", 1)[-1] for p in others} == NOT_NUMERIC, others
+    assert len(fields) >= 40
+    assert set(SPECIFIC_BAD) <= set(fields), set(SPECIFIC_BAD) - set(fields)
+    for prefix in ("dyna.dqn.", "dyna.model.", "meta.dqn.", "meta.", "dyna."):
+        assert any(p.startswith(prefix) for p in fields), prefix
+    uncovered = []
+    for path, value in fields.items():
+        bad_values = _generic_bad(value) + SPECIFIC_BAD.get(path, [])
+        assert bad_values, path
+        for bad in bad_values:
+            with pytest.raises(ValueError) as info:
+                _replace(base, path, bad)
+            message = str(info.value)
+            assert "\n" not in message
+            # Study-level messages use the option spelling (meta-episodes).
+            if path.rsplit(".", 1)[-1] not in message.replace("-", "_"):
+                uncovered.append((path, bad, message))
+    assert not uncovered, uncovered
+    # ... and the base itself, rebuilt the same way with its own values, is accepted.
+    for path, value in fields.items():
+        _replace(base, path, value)
+
+
+def test_messages_name_field_range_and_value():
+    from rlmeta.dqn import DQNConfig
+    from rlmeta.meta import MetaConfig
+
+    with pytest.raises(ValueError, match=r"^dqn.learning_rate must be finite and >= 0, "
+                                         r"got -1.0$"):
+        DQNConfig(learning_rate=-1.0)
+    with pytest.raises(ValueError, match=r"^dqn.discount must be in \(0, 1\], got 1.5$"):
+        DQNConfig(discount=1.5)
+    with pytest.raises(ValueError, match=r"^meta.epsilon_end must be in \[0, 1\], got nan$"):
+        MetaConfig(epsilon_end=math.nan)
+    with pytest.raises(ValueError, match="must be a positive integer, got 2.5"):
+        MetaConfig(batch_size=2.5)
+    DQNConfig(learning_rate=0.0)  # a frozen network is a valid DQN (tests use one) ...
+    with pytest.raises(ValueError, match="dyna.dqn.learning_rate must be finite and > 0"):
+        run.StudyConfig(dyna=run.DynaConfig(dqn=DQNConfig(learning_rate=0.0)))  # no study
+
+
+def test_seed_bound_matches_the_evaluation_offset():
+    assert run.MAX_SEED + study.EVAL_SEED_OFFSET == 2**32 - 1
+
+
+@pytest.mark.parametrize("env", run.ENVS)
+@pytest.mark.parametrize("preset", run.PRESETS)
+def test_every_preset_validates(env, preset):
+    config = run.parse(["--env", env, "--preset", preset])
+    assert config == run.preset_config(env, preset)
+    run.validate(config)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--dyna.dqn.learning-rate", "-1"],
+     "dyna.dqn.learning_rate must be finite and >= 0, got -1.0"),
+    (["--dyna.dqn.learning-rate", "nan"], "dyna.dqn.learning_rate must be finite"),
+    (["--meta.dqn.learning-rate", "0"], "meta.dqn.learning_rate must be finite and > 0"),
+    (["--dyna.model.delta-hidden", "32", "0"], "dyna.model.delta_hidden must be a tuple"),
+    (["--meta.dqn.discount", "1.5"], "meta.dqn.discount must be in (0, 1]"),
+    (["--dyna.epsilon-end", "-0.1"], "dyna.epsilon_end must be in [0, 1]"),
+    (["--seed", "-1"], "seed must be an integer in [0, "),
+    (["--meta-episodes", "8"], "meta.replay_capacity (12) must hold every meta-transition"),
+])
+def test_bad_option_one_line_exit_2_nothing_written(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    assert run.main([*SMOKE, *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1, err
+    assert message in err
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------- stubbed stages
+
+
+@pytest.fixture
+def stages(monkeypatch):
+    """Replace the study stages by stubs that record their calls (and the lock's owner)."""
+    calls = []
+
+    def stub(name):
+        def stage(config, out):
+            lock = json.load(open(os.path.join(out, LOCK_NAME)))
+            calls.append((name, lock["pid"]))
+        return stage
+
+    for name in ("train", "evaluate", "report"):
+        monkeypatch.setattr(study, name, stub(name))
+    return calls
+
+
+def _finish(out, config):
+    """Write train and evaluate checkpoints of a finished study (tiny fake arrays)."""
+    b = config.meta.batch_size
+    checkpoint.save(os.path.join(out, study.TRAIN_CKPT),
+                    {"meta": {}, "next_batch": config.meta_episodes // b,
+                     "records": {"score": np.zeros(config.meta_episodes)}})
+    checkpoint.save(os.path.join(out, study.EVAL_CKPT),
+                    {"results": {a: {"score": np.zeros(config.eval_runs)}
+                                 for a in config.approaches}})
+
+
+# ---------------------------------------------------------------- output path, no space
+
+
+def test_out_is_an_existing_file(tmp_path, capsys, stages):
+    path = tmp_path / "file"
+    path.write_text("x")
+    assert run.main([*SMOKE, "--out", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: --out {path} exists and is not a directory\n"
+    assert path.read_text() == "x" and not stages
+
+
+def test_out_impossible_path(capsys, stages):
+    assert run.main([*SMOKE, "--out", "/proc/nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot create --out /proc/nope:") and err.count("\n") == 1
+    assert not stages
+
+
+def test_out_unwritable_directory(tmp_path, capsys, monkeypatch, stages):
+    out = tmp_path / "ro"
+    out.mkdir()
+    out.chmod(0o500)
+    if os.geteuid() == 0:  # root writes anyway: make the lock's creation fail as it would
+        real_open = os.open
+
+        def no_write(path, flags, *args):
+            if str(path).startswith(str(out)) and flags & os.O_CREAT:
+                raise PermissionError(errno.EACCES, "Permission denied", str(path))
+            return real_open(path, flags, *args)
+
+        monkeypatch.setattr(os, "open", no_write)
+    try:
+        assert run.main([*SMOKE, "--out", str(out)]) == 2
+    finally:
+        out.chmod(0o700)
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: cannot write to --out {out}:") and err.count("\n") == 1
+    assert "Permission denied" in err and os.listdir(out) == [] and not stages
+
+
+def _no_space(monkeypatch):
+    def fsync(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_atomic_write_no_space_keeps_previous_and_cleans_up(tmp_path, monkeypatch):
+    path = str(tmp_path / "ckpt")
+    checkpoint.atomic_write_bytes(path, b"old")
+    _no_space(monkeypatch)
+    with pytest.raises(OSError) as info:
+        checkpoint.atomic_write_bytes(path, b"new")
+    assert info.value.errno == errno.ENOSPC and path in str(info.value)
+    assert open(path, "rb").read() == b"old"
+    assert os.listdir(tmp_path) == ["ckpt"]  # no .tmp-* left
+
+
+def test_no_space_during_a_stage_exit_3(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    path = os.path.join(out, study.TRAIN_CKPT)
+
+    def train(config, out):  # one checkpoint written, then the disk is full
+        checkpoint.save(path, {"next_batch": 1})
+        _no_space(monkeypatch)
+        checkpoint.save(path, {"next_batch": 2})
+
+    monkeypatch.setattr(study, "train", train)
+    assert run.main([*SMOKE, "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: cannot write {path} (")
+    assert "No space left on device" in err and "unchanged" in err
+    assert int(checkpoint.load(path)["next_batch"]) == 1
+    assert sorted(os.listdir(os.path.dirname(path))) == ["checkpoint.msgpack"]
+    assert not os.path.exists(os.path.join(out, LOCK_NAME))  # released
+
+
+# ---------------------------------------------------------------- lock
+
+
+def _lock(out, pid, host=None):
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, LOCK_NAME), "w") as f:
+        json.dump({"pid": pid, "host": host or socket.gethostname()}, f)
+
+
+@pytest.fixture
+def live_pid():
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    yield child.pid
+    child.kill()
+    child.wait()
+
+
+def test_second_process_refused(tmp_path, capsys, stages, live_pid):
+    out = str(tmp_path / "out")
+    _lock(out, live_pid)
+    assert run.main([*SMOKE, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"in use by another process (pid {live_pid}" in err
+    assert os.listdir(out) == [LOCK_NAME] and not stages  # the holder's lock is kept
+    assert json.load(open(os.path.join(out, LOCK_NAME)))["pid"] == live_pid
+
+
+def test_lock_of_another_host_refused(tmp_path):
+    out = str(tmp_path)
+    _lock(out, 1, host="elsewhere.invalid")
+    with pytest.raises(LockedError, match="locked by pid 1 on host elsewhere.invalid"):
+        StudyLock(out).acquire()
+
+
+def test_stale_lock_taken_over_and_released(tmp_path, capsys, stages):
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()  # reaped: its pid is not alive
+    out = str(tmp_path / "out")
+    _lock(out, child.pid)
+    assert run.main([*SMOKE, "--out", out]) == 0
+    err = capsys.readouterr().err
+    assert f"process {child.pid} that locked {out} is not running; taking over" in err
+    assert stages == [(name, os.getpid()) for name in ("train", "evaluate", "report")]
+    assert sorted(os.listdir(out)) == ["config.json"]  # lock released at the end
+
+
+def test_lock_released_on_interrupt(tmp_path, monkeypatch):
+    def train(config, out):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study, "train", train)
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out]) == 130
+    assert not os.path.exists(os.path.join(out, LOCK_NAME))
+
+
+def test_lock_unit(tmp_path):
+    out = str(tmp_path)
+    with StudyLock(out) as lock:
+        assert json.load(open(lock.path)) == {"pid": os.getpid(),
+                                              "host": socket.gethostname()}
+    assert not os.path.exists(lock.path)
+    with open(lock.path, "w") as f:
+        f.write('{"pid": 12')  # a writer killed mid-write: stale
+    StudyLock(out).acquire().release()
+    assert not os.path.exists(lock.path)
+
+
+# ---------------------------------------------------------------- fingerprint
+
+
+def test_code_fingerprint_files_and_exclusion(tmp_path, monkeypatch):
+    for rel, text in [("rlmeta/a.py", "a = 1"), ("rlmeta/envs/b.py", "b = 2"),
+                      ("experiments/run.py", "run"), ("experiments/report.py", "report"),
+                      ("experiments/notes.txt", "not code"), ("other/c.py", "outside")]:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    first = fingerprint.code_fingerprint(str(tmp_path))
+    assert sorted(first["files"]) == ["experiments/run.py", "rlmeta/a.py", "rlmeta/envs/b.py"]
+    assert set(first["versions"]) == {"jax", "jaxlib"} and first["versions"]["jax"]
+    (tmp_path / "experiments/report.py").write_text("newer report")
+    assert fingerprint.code_fingerprint(str(tmp_path)) == first  # report may change
+    (tmp_path / "rlmeta/envs/b.py").write_text("b = 3")
+    (tmp_path / "rlmeta/new.py").write_text("")
+    second = fingerprint.code_fingerprint(str(tmp_path))
+    assert second["sha256"] != first["sha256"]
+    assert fingerprint.changes(first, second) == ["rlmeta/envs/b.py", "rlmeta/new.py (new)"]
+    third = {**second, "versions": {"jax": "9.9", "jaxlib": second["versions"]["jaxlib"]}}
+    assert fingerprint.changes(second, third) == [f"jax {second['versions']['jax']} -> 9.9"]
+    real = fingerprint.code_fingerprint()
+    assert "rlmeta/dqn.py" in real["files"] and "experiments/report.py" not in real["files"]
+
+
+def _other_code(monkeypatch, path="rlmeta/dqn.py"):
+    real = fingerprint.code_fingerprint()
+    files = {**real["files"], path: "0" * 64}
+    changed = {**real, "files": files, "sha256": "f" * 64}
+    monkeypatch.setattr(fingerprint, "code_fingerprint", lambda root=None: changed)
+    return changed
+
+
+def _record(out):
+    return json.load(open(os.path.join(out, "config.json")))
+
+
+def test_resume_under_changed_code_refused_then_allowed(tmp_path, capsys, monkeypatch,
+                                                        stages):
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    recorded = _record(out)["code_fingerprint"]
+    assert recorded == fingerprint.code_fingerprint()
+    capsys.readouterr()
+    _other_code(monkeypatch)
+    assert run.main([*SMOKE, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "was computed by other code (rlmeta/dqn.py)" in err
+    assert "train batch 0/2 is still to compute" in err and "--allow-code-change" in err
+    assert _record(out)["code_fingerprint"] == recorded and not os.path.exists(
+        os.path.join(out, LOCK_NAME))
+    # Progress is read from the checkpoints: training done, evaluation half done.
+    checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {"next_batch": 2})
+    checkpoint.save(os.path.join(out, study.EVAL_CKPT),
+                    {"results": {"K=0": {"score": np.zeros(2)}, "K=16": {"score": np.zeros(0)}}})
+    assert run.main([*SMOKE, "--out", out, "--stage", "train"]) == 0  # nothing to train
+    assert run.main([*SMOKE, "--out", out, "--stage", "evaluate"]) == 2
+    assert "evaluate K=16 batch 0/1 is still to compute" in capsys.readouterr().err
+    assert "code_changes" not in _record(out)
+    stages.clear()
+    assert run.main([*SMOKE, "--out", out, "--allow-code-change"]) == 0
+    assert [name for name, _ in stages] == ["train", "evaluate", "report"]
+    record = _record(out)
+    assert record["code_fingerprint"]["sha256"] == "f" * 64
+    [change] = record["code_changes"]
+    assert change["batch"] == "evaluate K=16 batch 0/1" and change["fingerprint"] == "f" * 64
+    assert change["changed"] == ["rlmeta/dqn.py"] and change["time"]
+    assert run.main([*SMOKE, "--out", out]) == 0  # the new code is now the study's
+    assert len(_record(out)["code_changes"]) == 1
+
+
+def test_finished_study_reported_under_any_code(tmp_path, capsys, monkeypatch, stages):
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    _finish(out, run.parse(SMOKE))
+    before = _record(out)
+    _other_code(monkeypatch, "experiments/study.py")
+    assert run.main([*SMOKE, "--out", out]) == 0
+    assert _record(out) == before
+
+
+def test_legacy_config_without_fingerprint(tmp_path, capsys, monkeypatch, stages):
+    """runs/acrobot-paper/config.json (committed, git_commit only) as the example."""
+    out = str(tmp_path / "paper")
+    os.makedirs(out)
+    with open(os.path.join(fingerprint.REPO_ROOT, "runs", "acrobot-paper",
+                           "config.json")) as f:
+        legacy = json.load(f)
+    assert "code_fingerprint" not in legacy and legacy["git_commit"]
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(legacy, f)
+    paper = ["--env", "acrobot", "--preset", "paper", "--out", out, "--no-progress"]
+    monkeypatch.setattr(run, "_git_clean_at", lambda commit: False)
+    assert run.main(paper) == 2  # same study (identity matches), other code: refused
+    err = capsys.readouterr().err
+    assert "predates code fingerprints" in err and legacy["git_commit"] in err
+    assert run.main([*paper, "--stage", "report"]) == 0  # nothing to compute: fine
+    assert "code_fingerprint" not in _record(out)
+    monkeypatch.setattr(run, "_git_clean_at", lambda commit: commit == legacy["git_commit"])
+    assert run.main(paper) == 0  # checked out at its commit: fingerprint recorded in place
+    record = _record(out)
+    assert record["code_fingerprint"] == fingerprint.code_fingerprint()
+    assert "code_changes" not in record and record["study"] == legacy["study"]
+
+
+def test_legacy_unfinished_allowed_with_override(tmp_path, monkeypatch, stages):
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    record = _record(out)
+    del record["code_fingerprint"]
+    checkpoint.atomic_write_text(os.path.join(out, "config.json"), json.dumps(record))
+    monkeypatch.setattr(run, "_git_clean_at", lambda commit: False)
+    assert run.main([*SMOKE, "--out", out]) == 2
+    assert run.main([*SMOKE, "--out", out, "--allow-code-change"]) == 0
+    [change] = _record(out)["code_changes"]
+    assert change["batch"] == "train batch 0/2" and "predates" in change["changed"][0]
+
+
+def test_git_clean_at_unknown_commit():
+    assert not run._git_clean_at("0" * 40) and not run._git_clean_at(None)
+
+
+# ---------------------------------------------------------------- study identity
+
+
+def test_identity_absent_field_matches_its_default():
+    config = run.preset_config("mountaincar", "smoke")
+    recorded = run.identity(config)
+    assert run.identity_differences(recorded, config) == []
+    assert "allow_code_change" not in recorded
+    # A field added after the study was recorded, at its default: the same study.
+    del recorded["dyna"]["model"]["validation_chunk"]
+    del recorded["meta"]["dqn"]["loss"]
+    assert run.identity_differences(recorded, config) == []
+    # ... not at its default: another study.
+    changed = dataclasses.replace(config, dyna=dataclasses.replace(
+        config.dyna, model=dataclasses.replace(config.dyna.model, validation_chunk=7)))
+    assert run.identity_differences(recorded, changed) == ["dyna.model.validation_chunk"]
+    # A whole nested config absent: matches only if it is the default instance.
+    del recorded["dyna"]["model"]
+    assert run.identity_differences(recorded, config) == ["dyna.model"]  # max_epochs=2
+    recorded["dyna"]["model"] = run.identity(config)["dyna"]["model"]
+    recorded["dyna"]["obsolete"] = 1
+    recorded["seed"] = 3
+    assert run.identity_differences(recorded, config) == ["seed", "dyna.obsolete"]
+
+
+def test_prepare_output_accepts_a_recorded_study_without_a_new_field(tmp_path, capsys,
+                                                                      stages):
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    record = _record(out)
+    del record["study"]["dyna"]["dqn"]["loss"]
+    checkpoint.atomic_write_text(os.path.join(out, "config.json"), json.dumps(record))
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    assert run.main([*SMOKE, "--out", out, "--stage", "report",
+                     "--dyna.dqn.loss", "mse"]) == 2
+    assert "differs in: dyna.dqn.loss" in capsys.readouterr().err
