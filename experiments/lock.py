@@ -55,7 +55,10 @@ def _directory_mutex(directory: str):
         return
     fd = os.open(directory, os.O_RDONLY)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:  # a filesystem without flock (some network ones): O_EXCL only
+            pass
         yield
     finally:
         os.close(fd)  # closing releases the flock
