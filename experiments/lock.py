@@ -106,8 +106,8 @@ class StudyLock:
                 elif pid_alive(pid) and pid != self.owner["pid"]:
                     raise LockedError(
                         f"{self.directory} is in use by another process (pid {pid}, "
-                        f"lock {self.path}); wait for it to end or stop it (if pid {pid} is not a "
-                        "study, delete the lock file)")
+                        f"lock {self.path}); wait for it to end or stop it (if pid {pid} "
+                        "is not a study, delete the lock file)")
                 elif pid == self.owner["pid"]:
                     # Not taken by this object: a dead process whose pid was reused.
                     note = f"the lock of {self.directory} names this process's own pid {pid}"

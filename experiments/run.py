@@ -346,8 +346,8 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
 
     Read from the checkpoints: training is finished when its ``next_batch`` reaches
     ``meta_episodes / meta.batch_size`` (or META is not scored), evaluation when every
-    approach has ``eval_runs`` scores. E.g. ``"train batch 55/200"``; a checkpoint that
-    cannot be read counts as pending.
+    approach has ``eval_runs`` scores. E.g. ``"train batch 55/200"``. A corrupted
+    checkpoint raises `CheckpointError` (reported as such, exit 3).
     """
     from experiments import checkpoint, study
 
@@ -356,8 +356,9 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
         path = os.path.join(out, study.TRAIN_CKPT)
         try:
             done = int(checkpoint.load(path)["next_batch"]) if os.path.exists(path) else 0
-        except (checkpoint.CheckpointError, OSError, KeyError, TypeError, ValueError):
-            return f"train (checkpoint {path} unreadable)"
+        except (KeyError, TypeError, ValueError) as e:
+            raise checkpoint.CheckpointError(
+                f"{path} does not match this study ({e})") from None
         if done < num_batches:
             return f"train batch {done}/{num_batches}"
     if config.stage in ("all", "evaluate"):
@@ -372,9 +373,9 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
                 done = len(np.asarray(scores)) // config.eval_batch_size
                 if done < num_batches:
                     return f"evaluate {approach} batch {done}/{num_batches}"
-        except (checkpoint.CheckpointError, OSError, KeyError, TypeError, ValueError,
-                AttributeError):
-            return f"evaluate (checkpoint {path} unreadable)"
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise checkpoint.CheckpointError(
+                f"{path} does not match this study ({e})") from None
     return None
 
 
@@ -510,6 +511,8 @@ def main(argv=None) -> int:
 
 def _run(config: StudyConfig, locks: list) -> int:
     """`main` after parsing: the output directory (lock appended to ``locks``), stages."""
+    from experiments.checkpoint import CheckpointError
+
     out, error, code = None, None, 2
     try:
         # Process 0 checks, locks and records the output directory; the others learn the
@@ -521,7 +524,7 @@ def _run(config: StudyConfig, locks: list) -> int:
             out = output_dir(config)
     except ValueError as e:
         error = _error_text(e)
-    except OSError as e:  # config.json could not be written (no space left)
+    except (CheckpointError, OSError) as e:  # a corrupted checkpoint; no space left
         error, code = _error_text(e), 3
     if config.num_processes > 1:
         import numpy as np
@@ -533,7 +536,6 @@ def _run(config: StudyConfig, locks: list) -> int:
         print(f"error: {error}", file=sys.stderr)
         return code
     from experiments import study
-    from experiments.checkpoint import CheckpointError
 
     try:
         if config.stage in ("all", "train") and "META" in config.approaches:

@@ -406,7 +406,8 @@ def test_resume_under_changed_code_refused_then_allowed(tmp_path, capsys, monkey
     # Progress is read from the checkpoints: training done, evaluation half done.
     checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {"next_batch": 2})
     checkpoint.save(os.path.join(out, study.EVAL_CKPT),
-                    {"results": {"K=0": {"score": np.zeros(2)}, "K=16": {"score": np.zeros(0)}}})
+                    {"results": {"K=0": {"score": np.zeros(2)},
+                                 "K=16": {"score": np.zeros(0)}}})
     assert run.main([*SMOKE, "--out", out, "--stage", "train"]) == 0  # nothing to train
     assert run.main([*SMOKE, "--out", out, "--stage", "evaluate"]) == 2
     assert "evaluate K=16 batch 0/1 is still to compute" in capsys.readouterr().err
@@ -431,6 +432,21 @@ def test_finished_study_reported_under_any_code(tmp_path, capsys, monkeypatch, s
     _other_code(monkeypatch, "experiments/study.py")
     assert run.main([*SMOKE, "--out", out]) == 0
     assert _record(out) == before
+
+
+def test_corrupted_checkpoint_under_changed_code_exit_3(tmp_path, capsys, monkeypatch,
+                                                       stages):
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    path = os.path.join(out, study.TRAIN_CKPT)
+    checkpoint.save(path, {"next_batch": 1})
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) - 3)
+    _other_code(monkeypatch)
+    capsys.readouterr()
+    assert run.main([*SMOKE, "--out", out]) == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "truncated or corrupted" in err
 
 
 def test_legacy_config_without_fingerprint(tmp_path, capsys, monkeypatch, stages):
