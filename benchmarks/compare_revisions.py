@@ -5,7 +5,7 @@ same phase with that tree and with the working tree (``--after``, default: the w
 tree as it is), each in its own process, alternating ``--rounds`` times (B A B A ...), so
 that a noisy machine's slow spells hit both. Each process builds the same start state
 (``--fill-phases`` phases with K = 0 from a fixed seed, the paper config) with the same
-compiled ``jit(vmap(run_phase))`` (compile time reported apart), runs it once more to warm up, then
+compiled ``jit(vmap(phase then plan))`` (``run_phase`` at revisions before the split) (compile time reported apart), runs it once more to warm up, then
 times ``--repeats`` calls (each ended with `block_until_ready`) and saves the phase's
 outputs; the parent checks that both revisions produced the same bits.
 
@@ -47,7 +47,13 @@ env_name, batch, k, fill, repeats, out = sys.argv[1:7]
 batch, k, fill, repeats = int(batch), int(k), int(fill), int(repeats)
 env, params = make(env_name, "paper-train")
 dyna = make_dyna(env, DynaConfig.paper(env_name))
-phase = jax.vmap(dyna.run_phase, in_axes=(0, None))
+if hasattr(dyna, "run_phase"):  # revisions before the phase/plan split
+    phase = jax.vmap(dyna.run_phase, in_axes=(0, None))
+else:  # one decision: a phase, then the planning with K
+    def decision(state, k):
+        state, stats = dyna.phase(state)
+        return dyna.plan(state, k)[0], stats
+    phase = jax.vmap(decision, in_axes=(0, None))
 state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(
     jax.random.split(jax.random.PRNGKey(0), batch), params)
 t0 = time.perf_counter()

@@ -1,6 +1,6 @@
 """Inner-loop throughput: whole Dyna-DQN phases, in real env steps and updates per second.
 
-What is timed is what training runs: ``jax.jit(jax.vmap(dyna.run_phase, in_axes=(0, None)),
+What is timed is what training runs: one decision (``dyna.phase`` then ``dyna.plan(K)``), ``jax.jit(jax.vmap(decision, in_axes=(0, None)),
 donate_argnums=0)`` over a batch of ``B`` independent runs, with K passed unbatched (a
 Python int). rlmeta.dyna intends the planning ``lax.cond`` to stay a real branch then, so
 that K = 0 skips the synthetic work; the breakdown times ``plan(K=0)`` to check it (with
@@ -42,10 +42,12 @@ import importlib.metadata
 import json
 import math
 import os
+import dataclasses
 import platform
 import resource
 import sys
 import time
+import types
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +64,6 @@ elif "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # run as a script from a checkout without installing
@@ -70,7 +71,8 @@ if str(REPO) not in sys.path:  # run as a script from a checkout without install
 
 from rlmeta import buffer as replay  # noqa: E402
 from rlmeta.dqn import make_dqn  # noqa: E402
-from rlmeta.dyna import DynaConfig, make_dyna  # noqa: E402
+from rlmeta.compaction import CompactionConfig  # noqa: E402
+from rlmeta.dyna import DynaConfig, make_dyna, phase_keys  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
 from rlmeta.model import VALIDATION_EVERY, ModelConfig, make_model  # noqa: E402
 from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
@@ -79,7 +81,7 @@ DEFAULT_OUT = REPO / "benchmarks" / "results" / "inner_loop.json"
 ENVS = ("mountaincar", "acrobot")
 
 MEASURES = (
-    "env_steps_per_sec = B * P * phases / (wall time of the timed run_phase calls); each "
+    "env_steps_per_sec = B * P * phases / (wall time of the timed decision calls); each "
     "call is a whole phase (planning with K, P real steps with one DQN update each, model "
     "training on all of D, model-error stats, curve evaluation), ended with "
     "block_until_ready. Timed phases follow `warmup_phases` untimed ones from a fresh run "
@@ -228,14 +230,10 @@ def flop_costs(env, config: DynaConfig) -> dict:
     out["dqn_update"] = xla_flops(jax.jit(dqn.update).lower(agent, batch).compile())
 
     mstate = model.init(key)
-    optimizer = optax.adam(config.model.learning_rate)  # as in rlmeta.model
     mrows = jnp.ones((config.model.batch_size, replay.row_width(obs_size)), jnp.float32)
     mbatch = replay.unpack(mrows, obs_size)
 
-    def model_step(params, opt_state, normalizer, batch):
-        grads = jax.grad(model.loss)(params, normalizer, batch)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state
+    model_step = model.update
 
     out["model_update"] = xla_flops(
         jax.jit(model_step)
@@ -255,6 +253,28 @@ def estimate_flops(flops: dict, dqn_updates: float, model_updates: float) -> flo
 # one (env, batch size): compile, warm up, time each K
 
 
+def with_compaction(model_config: ModelConfig, enabled: bool) -> ModelConfig:
+    """``model_config`` with the compacting batching rule of training on or off."""
+    return dataclasses.replace(model_config, compaction=CompactionConfig(
+        **{**dataclasses.asdict(model_config.compaction), "enabled": enabled}))
+
+
+def decision(dyna):
+    """One decision's work, ``(state, k) -> (state, (PhaseStats, PlanStats))``: a phase,
+    then the planning with K that follows it."""
+    def fn(state, k):
+        state, stats = dyna.phase(state)
+        state, plans = dyna.plan(state, k)
+        return state, (stats, plans)
+    return fn
+
+
+def merged(stats):
+    """A decision's (PhaseStats, PlanStats) as one namespace of numpy arrays."""
+    return types.SimpleNamespace(**{f: np.asarray(getattr(x, f)) for x in stats
+                                    for f in x.__dataclass_fields__})
+
+
 class Setup:
     """The compiled functions of one (env, config, B)."""
 
@@ -263,12 +283,15 @@ class Setup:
         self.env_name, self.config, self.batch = env_name, config, batch
         self.env, self.params = make(env_name, preset)
         self.compact_model_vmap = compact_model_vmap
-        self.dyna = make_dyna(self.env, config, compact_model_vmap=compact_model_vmap)
+        config = dataclasses.replace(config, model=with_compaction(config.model,
+                                                                   compact_model_vmap))
+        self.config = config
+        self.dyna = make_dyna(self.env, config)
         keys = jax.random.split(jax.random.PRNGKey(seed), batch)
         self.mesh = batch_mesh(batch)  # the largest device count dividing B
         init = jax.jit(shard_runs(self.dyna.init, (0, None), self.mesh))
         self.state = jax.block_until_ready(init(keys, self.params))
-        phase = jax.jit(shard_runs(self.dyna.run_phase, (0, None), self.mesh),
+        phase = jax.jit(shard_runs(decision(self.dyna), (0, None), self.mesh),
                         donate_argnums=0)
         self.compile_s, self.phase = compile_timed(phase, self.state, 0)
         self.memory = memory_analysis(self.phase)
@@ -281,7 +304,7 @@ class Setup:
         for _ in range(n):
             dt, (state, s) = timed(self.phase, state, k)
             times.append(dt)
-            stats.append(jax.tree.map(np.asarray, s))
+            stats.append(merged(s))
         return state, times, stats
 
 
@@ -364,16 +387,9 @@ def warm_up(setup: Setup, fill_steps: int, fill_k: int, max_phases: int) -> tupl
 
 
 def _phase_keys(keys):
-    """The (train, eval) keys run_phase derives from a state's key: plan splits the key
-    once (even when it does not plan), run_phase then splits the new key into 5. Mirrors
-    rlmeta.dyna; if that changes the breakdown still times the same work, only with other
-    keys (the record's `epochs_match` then tells)."""
-    def one(k):
-        k = jax.random.split(k)[0]
-        parts = jax.random.split(k, 5)
-        return parts[2], parts[4]
-
-    return jax.vmap(one)(keys)
+    """The (train, eval) keys of the next phase from a batch of run keys (`phase_keys`)."""
+    parts = jax.vmap(phase_keys)(keys)
+    return parts.train, parts.evaluation
 
 
 def breakdown(setup: Setup, state, k_plan: int) -> dict:
@@ -381,11 +397,10 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
     (kept). The residual, K=0 phase - plan(0) - model.train - evaluate, is acting + real
     updates + model-error statistics (+ the small phase bookkeeping)."""
     dyna, cfg, env = setup.dyna, setup.config, setup.env
-    model = make_model(cfg.model, env.observation_size, env.num_actions,
-                       compact_vmap=setup.compact_model_vmap)
+    model = dyna.model
     # The other batching of model training, timed on the same inputs: compact vs plain.
-    other = make_model(cfg.model, env.observation_size, env.num_actions,
-                       compact_vmap=not setup.compact_model_vmap)
+    other = make_model(with_compaction(cfg.model, not setup.compact_model_vmap),
+                       env.observation_size, env.num_actions)
     plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None)))
     train = jax.jit(jax.vmap(model.train))
     evaluate = jax.jit(jax.vmap(dyna.evaluate, in_axes=(0, 0, None)), static_argnums=2)
@@ -402,7 +417,7 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
     t_plan0, _ = timed(plan_c, state, 0)
 
     t_phase0, (after, stats) = timed(setup.phase, copy_tree(state), 0)
-    stats = jax.tree.map(np.asarray, stats)
+    stats = merged(stats)
 
     compile_s["train"], train_c = compile_timed(train, state.model, after.real, train_keys)
     t_train, (_, info) = timed(train_c, state.model, after.real, train_keys)
@@ -465,7 +480,7 @@ def sweep_capacity(env_name: str, preset: str, capacities, batch: int, phase_ste
         keep = copy_tree(state)
         state, times, stats = setup.run_phases(state, 0, 1)
         # model.train on its own (same inputs as inside the phase), to split it out.
-        model = make_model(cfg.model, setup.env.observation_size, setup.env.num_actions)
+        model = setup.dyna.model
         train_keys, _ = _phase_keys(keep.key)
         _, train_c = compile_timed(jax.jit(jax.vmap(model.train)), keep.model, state.real,
                                    train_keys)

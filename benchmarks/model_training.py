@@ -3,7 +3,7 @@
 From a real run state (B runs of the paper config, K = 0 phases until D holds
 ``--fill-steps`` transitions, split over the CPU devices like the inner-loop benchmark),
 times ``jit(vmap(model.train))`` on the same inputs (the phase's model, its buffer and its
-training key) with ``rlmeta.model.make_model(..., compact_vmap=False)`` (every run steps
+training key) with ``ModelConfig(compaction=CompactionConfig(enabled=False))`` (every run steps
 until the batch's slowest stops) and with the default rule (each epoch only on the runs
 still training, ``--lanes`` at a time), interleaved ``--repeats`` times on one device so
 that machine noise hits both alike. Compile time is reported apart; each call ends with
@@ -21,6 +21,7 @@ up to whole chunks).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -34,6 +35,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rlmeta.dyna import DynaConfig  # noqa: E402
+from rlmeta.compaction import CompactionConfig  # noqa: E402
 from rlmeta.model import make_model  # noqa: E402
 
 
@@ -98,8 +100,9 @@ def main(argv=None) -> dict:
     variants = {"plain_vmap": None, **{f"compact_{n}_lanes": n for n in args.lanes}}
     compiled, compile_s = {}, {}
     for name, lanes in variants.items():
-        model = make_model(config.model, env.observation_size, env.num_actions,
-                           compact_vmap=lanes is not None, compact_lanes=lanes or 1)
+        compaction = CompactionConfig(enabled=lanes is not None, lanes=lanes or 1)
+        model = make_model(dataclasses.replace(config.model, compaction=compaction),
+                           env.observation_size, env.num_actions)
         compile_s[name], compiled[name] = il.compile_timed(jax.jit(jax.vmap(model.train)),
                                                            *inputs)
     times = {name: [] for name in variants}

@@ -3,7 +3,7 @@
 A quicker companion of `model_training.py` (no Dyna phases to fill the buffers): B
 buffers of ``--capacity`` rows holding ``--size`` transitions of a smooth synthetic
 MountainCar-sized system (obs 2, actions 3), one start model per run, then
-``jit(vmap(model.train))`` with (a) the plain vmap (`compact_vmap=False`), (b) the
+``jit(vmap(model.train))`` with (a) the plain vmap (`CompactionConfig(enabled=False)`), (b) the
 compacting rule with 4 lanes always (`full_width_above=1.0`) and (c) the default rule
 (whole-batch epochs while more than 3/4 of the runs train, 4-lane chunks after), each
 compiled apart, then timed ``--repeats`` times interleaved in one process (each call
@@ -29,14 +29,15 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from rlmeta import buffer as replay  # noqa: E402
+from rlmeta.compaction import CompactionConfig  # noqa: E402
 from rlmeta.model import ModelConfig, make_model  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import json_report  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-VARIANTS = {"plain vmap": dict(compact_vmap=False),
-            "compact, 4 lanes always": dict(compact_lanes=4, full_width_above=1.0),
-            "default (wide, then 4-lane chunks)": dict()}
+VARIANTS = {"plain vmap": CompactionConfig(enabled=False),
+            "compact, 4 lanes always": CompactionConfig(lanes=4, full_width_above=1.0),
+            "default (wide, then 4-lane chunks)": CompactionConfig()}
 
 
 def main(argv=None) -> dict:
@@ -62,10 +63,10 @@ def main(argv=None) -> dict:
     buf = replay.BufferState(data=rows, size=jnp.full((b,), args.size, jnp.int32),
                              position=jnp.zeros((b,), jnp.int32))
     keys = jax.random.split(jax.random.PRNGKey(1), b)
-    config = ModelConfig(max_epochs=args.max_epochs)
     compiled, records = {}, {}
-    for name, kwargs in VARIANTS.items():
-        model = make_model(config, obs_size, actions, **kwargs)
+    for name, compaction in VARIANTS.items():
+        config = ModelConfig(max_epochs=args.max_epochs, compaction=compaction)
+        model = make_model(config, obs_size, actions)
         state = jax.vmap(model.init)(keys)
         t0 = time.perf_counter()
         compiled[name] = jax.jit(jax.vmap(model.train)).lower(state, buf, keys).compile()

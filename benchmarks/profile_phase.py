@@ -3,9 +3,9 @@
 Fills ``--fill-phases`` phases of a vmapped paper-config batch (``--lanes`` runs, K = 0,
 so a model exists), then traces (`jax.profiler`, via `profile_step.op_profile`) one call
 of each of two compiled programs on that state: ``plan`` (the P synthetic steps of
-K = ``--k``: a model step, an action and a DQN update each) and ``run_phase`` with K = 0
+K = ``--k``: a model step, an action and a DQN update each) and ``phase``
 (P real steps with their DQN updates, then model training, statistics and the
-learning-curve evaluation). Times are per loop step (P per call), so the ``run_phase``
+learning-curve evaluation). Times are per loop step (P per call), so the ``phase``
 figures include model training spread over its P steps; its one-off ops (the sort of
 a training's random order, ``calls_per_step`` ~0) stand out in the top-op list. Tracing
 adds per-op overhead: read the split, not the absolute numbers. ``--phase-steps`` below
@@ -60,11 +60,11 @@ def main(argv=None) -> dict:
     state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(
         jax.random.split(jax.random.PRNGKey(0), args.lanes), params)
     # K traced: the one compiled phase program fills the batch and is then profiled.
-    phase = jax.jit(jax.vmap(dyna.run_phase, in_axes=(0, None))).lower(state, 0).compile()
+    phase = jax.jit(jax.vmap(dyna.phase)).lower(state).compile()
     for _ in range(args.fill_phases):
-        state, _ = phase(state, 0)
+        state, _ = phase(state)
     plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(state, args.k).compile()
-    programs = {"plan": (plan, (state, args.k)), "run_phase_k0": (phase, (state, 0))}
+    programs = {"plan": (plan, (state, args.k)), "phase": (phase, (state,))}
     results = {}
     for name, (compiled, call_args) in programs.items():
         jax.block_until_ready(compiled(*call_args))  # warm-up

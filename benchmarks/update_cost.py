@@ -25,7 +25,6 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import optax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from rlmeta import buffer as replay  # noqa: E402
@@ -67,16 +66,13 @@ def step_functions():
     """``[(name, step_fn, init)]`` of the two measured steps (MountainCar sizes)."""
     dqn = make_dqn(DQNConfig(), OBS, ACTIONS)
     model = make_model(ModelConfig(), OBS, ACTIONS)
-    optimizer = optax.adam(ModelConfig().learning_rate)
 
     def dqn_step(state, batch):
         return dqn.update(state, batch)[0]
 
-    def model_step(state, batch):  # what one minibatch of model.train does
-        grads = jax.grad(model.loss)(state.params, state.normalizer, batch)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        return state.replace(params=optax.apply_updates(state.params, updates),
-                             opt_state=opt_state)
+    def model_step(state, batch):  # one minibatch step of model.train
+        params, opt_state = model.update(state.params, state.opt_state, state.normalizer, batch)
+        return state.replace(params=params, opt_state=opt_state)
 
     return [("dqn_update", dqn_step, dqn.init), ("model_step", model_step, model.init)]
 

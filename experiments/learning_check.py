@@ -38,12 +38,13 @@ def run_batch(env_name: str, k: int, seeds: int, seed0: int, preset: str, overri
     keys = jax.vmap(lambda s: jax.random.PRNGKey(s))(jnp.arange(seed0, seed0 + seeds))
     init_keys, eval_keys = jax.vmap(lambda k: jax.random.split(k))(keys).transpose(1, 0, 2)
     state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(init_keys, params)
-    phase = jax.jit(jax.vmap(dyna.run_phase, in_axes=(0, None)), donate_argnums=0)
+    phase = jax.jit(jax.vmap(dyna.phase), donate_argnums=0)
     plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None)), donate_argnums=0)
     evaluate = jax.jit(jax.vmap(dyna.evaluate, in_axes=(0, 0, None)), static_argnums=2)
     stats, start = [], time.time()
     for i in range(config.num_phases):
-        state, s = phase(state, 0 if i == 0 else k)
+        state, s = phase(state)
+        state, _ = plan(state, k)
         s = jax.tree.map(np.asarray, s)
         stats.append(s)
         print(
@@ -53,7 +54,6 @@ def run_batch(env_name: str, k: int, seeds: int, seed0: int, preset: str, overri
             f"({time.time() - start:.0f}s)",
             flush=True,
         )
-    state, _ = plan(state, k)
     scores = np.asarray(evaluate(state, eval_keys, config.final_eval_episodes))
     wall = time.time() - start
     stacked = {f: np.stack([getattr(s, f) for s in stats], 1).tolist() for f in stats[0].__dataclass_fields__}

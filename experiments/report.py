@@ -56,7 +56,8 @@ def _save(fig, out: str, name: str) -> str:
     return path
 
 
-def figures(env: str, results: dict, train_records, out: str) -> list[str]:
+def figures(env: str, results: dict, train_records, out: str,
+            max_rollout_length: int) -> list[str]:
     """Learning curves, META's K per phase, and the meta-training curve (PNG)."""
     import matplotlib
 
@@ -84,7 +85,7 @@ def figures(env: str, results: dict, train_records, out: str) -> list[str]:
         x = np.arange(1, ks.shape[1] + 1)
         ax.plot(x, ks.mean(0), color="C6")
         ax.fill_between(x, ks.mean(0) - ks.std(0), ks.mean(0) + ks.std(0), alpha=0.25, color="C6")
-        ax.set(xlabel="decision (phase end)", ylabel="rollout length K", ylim=(-1, 33),
+        ax.set(xlabel="decision (phase end)", ylabel="rollout length K", ylim=(-1, max_rollout_length + 1),
                title=f"{env}: metareasoner's K (mean ± std over test runs)")
         written.append(_save(fig, out, "meta_rollout_length.png"))
 
@@ -136,7 +137,8 @@ def write_all(config, out: str, results: dict, train_records) -> None:
             for p in range(ks.shape[1]):
                 w.writerow([a, i, p + 1, int(ks[i, p])] + [c[i, p].item() for c in cols])
     atomic_write_text(os.path.join(out, "phases.csv"), rows.getvalue())
-    pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out)
+    pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out,
+                   config.dyna.max_rollout_length)
     d = config.dyna
     md = (f"# {config.env}: {config.preset} preset\n\nFinal greedy evaluation on "
           f"`paper-test` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "

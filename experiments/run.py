@@ -244,6 +244,7 @@ def main(argv=None) -> int:
         return 2
     from experiments import study
     from experiments.checkpoint import CheckpointError
+    from experiments.study import DivergedError
 
     try:
         if config.stage in ("all", "train") and "META" in config.approaches:
@@ -252,7 +253,7 @@ def main(argv=None) -> int:
             study.evaluate(config, out)
         if config.stage in ("all", "report") and config.process_id == 0:
             study.report(config, out)
-    except CheckpointError as e:
+    except (CheckpointError, DivergedError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:

@@ -17,7 +17,6 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 from tqdm import tqdm
@@ -65,6 +64,28 @@ def _stats_dict(stats, prefix="stats."):
     return {prefix + f: np.asarray(getattr(stats, f)) for f in stats.__dataclass_fields__}
 
 
+class DivergedError(RuntimeError):
+    """A batch produced a non-finite loss, parameter, statistic or score."""
+
+
+def check_finite(records: dict, where: str) -> None:
+    """Raise `DivergedError` naming the first run and phase of a batch's ``records`` (from
+    `_stats_dict`, ``[B]`` or ``[B, phases]`` arrays) whose ``stats.finite`` flag is off
+    or whose score is not finite. Called before the batch is saved, so the checkpoint
+    keeps the last good batch."""
+    finite = np.asarray(records["stats.finite"], bool)  # [B, phases]
+    bad = np.argwhere(~finite)
+    if len(bad):
+        run, phase = bad[0]
+        raise DivergedError(f"{where}: run {run} diverged in phase {phase + 1} (a non-finite "
+                            "loss, parameter or statistic); nothing of this batch was saved")
+    score = np.asarray(records["score"], np.float64)
+    if not np.all(np.isfinite(score)):
+        run = int(np.argmax(~np.isfinite(score)))
+        raise DivergedError(f"{where}: run {run} has a non-finite final score; nothing of "
+                            "this batch was saved")
+
+
 def load_train(config, out, trainer):
     """``(meta_state, next_batch, records)`` from the training checkpoint (or fresh)."""
     meta = trainer.init(jax.random.PRNGKey(config.seed))
@@ -99,7 +120,8 @@ def train(config, out):
             new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                    "actions": episodes.actions, "rewards": episodes.rewards,
                    "epsilon": np.full((b,), epsilon, np.float32),
-                   **_stats_dict(episodes.stats)}
+                   **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan.")}
+            check_finite(new, f"meta-training batch {j + 1}")
             records = _append(records, new)
             _save(os.path.join(out, TRAIN_CKPT),
                   {"meta": meta, "next_batch": j + 1, "records": records})
@@ -141,13 +163,16 @@ def evaluate(config, out):
                         frozen, play = meta, jax.jit(trainer.play)
                     episodes = to_host(play(frozen, keys, params, 0.0, False)[1])
                     new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
-                           **_stats_dict(episodes.stats)}
+                           **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan.")}
                 else:
                     run_heuristic = run_heuristic or _heuristic_runner(dyna, mesh)
-                    ks = schedules.rollout_lengths(approach, config.dyna.num_phases)
-                    stats, score = to_host(run_heuristic(keys, params, ks)[1:])
-                    new = {"score": score, "rollout_lengths": jnp.tile(ks, (b, 1)),
-                           **_stats_dict(stats)}
+                    ks = schedules.rollout_lengths(approach, config.dyna.num_phases,
+                                                   config.dyna.max_rollout_length)
+                    stats, plans, score = to_host(run_heuristic(keys, params, ks)[1:])
+                    # The K each run used (the planning's record, after the cap).
+                    new = {"score": score, "rollout_lengths": plans.rollout_length,
+                           **_stats_dict(stats), **_stats_dict(plans, "plan.")}
+                check_finite(new, f"{approach} evaluation batch {j + 1}")
                 records = _append(records, new)
                 done[approach] = records
                 _save(path, {"results": done})

@@ -1,26 +1,25 @@
 """Dyna-DQN, the inner learner (paper Algorithm 1 and appendix 10.2; SPEC section 2).
 
 `make_dyna(env, config)` closes over a static config and an env and returns pure
-functions; the caller decides where `jit` and `vmap` go:
+functions; the caller decides where `jit` and `vmap` go. A run reads like Algorithm 1:
 
     dyna = make_dyna(env, DynaConfig.paper("mountaincar"))
-    state = dyna.init(key, env_params)                     # one run
-    state, stats = dyna.run_phase(state, rollout_length)   # plan with K, then a phase
-    ...
-    state, _ = dyna.plan(state, rollout_length)            # the last decision's rollouts
+    state = dyna.init(key, env_params)                  # one run
+    for k in rollout_lengths:                           # one decision per phase
+        state, stats = dyna.phase(state)                # P real steps, model, statistics
+        state, planned = dyna.plan(state, k)            # empty D', P synthetic steps
     score = dyna.evaluate(state, key, 100)
 
-A run of N real steps has ``N / P`` phases and as many decisions. Decision i is taken
-after phase i's real steps and the model training that ends it; its rollout length K
-drives the P synthetic steps that come next. `run_phase(state, K)` therefore first plans
-with K (nothing before the first phase: there is no model yet), then takes the next P
-real steps, trains the model and returns that phase's statistics (the meta-state's
-ingredients). The last decision's rollouts are `plan(state, K)`, followed by the final
-evaluation. `run(key, env_params, rollout_lengths)` does a whole run for a K sequence.
+`phase` takes P real steps with one DQN update from D after each, trains the model on D
+and returns the phase's statistics (the meta-state's ingredients). The decision taken
+after it sets K, and `plan(state, K)` runs the P synthetic steps of rollouts of length K
+from the model. `run(key, env_params, rollout_lengths)` is a scan over the decisions.
 
 K is a traced value: runs with different K (0 included) share one compiled function
 under `vmap`. Pass K unbatched (``in_axes=None``) when every run uses the same K; then the
 planning `lax.cond` stays a real branch and a K = 0 batch skips the synthetic work.
+K is clipped to ``[0, config.max_rollout_length]``, the one cap on K (schedules, the
+meta-MDP and the report take it from the config); `PlanStats` records the K used.
 """
 
 from __future__ import annotations
@@ -34,9 +33,11 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import episodes
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import (
+    DQN,
     DQNConfig,
     DQNState,
     epsilon_greedy_from_draws,
@@ -45,7 +46,8 @@ from rlmeta.dqn import (
     make_dqn,
 )
 from rlmeta.envs.core import Environment, autoreset_draws, step_autoreset_presampled
-from rlmeta.model import ModelConfig, ModelState, make_model
+from rlmeta.episodes import EpisodeLog
+from rlmeta.model import Model, ModelConfig, ModelState, make_model
 
 PAPER_TOTAL_STEPS = {"mountaincar": 150_000, "acrobot": 120_000}
 
@@ -116,21 +118,6 @@ class DynaConfig:
 
 
 @struct.dataclass
-class EpisodeLog:
-    """The current episode, and the episodes that ended in the current phase."""
-
-    current_return: jax.Array  # []
-    current_length: jax.Array  # [] int32
-    current_initial_obs: jax.Array  # [obs_size]
-    count: jax.Array  # [] int32 episodes ended this phase
-    return_sum: jax.Array  # []
-    length_sum: jax.Array  # []
-    initial_obs: jax.Array  # [max_episodes_per_phase, obs_size]
-    returns: jax.Array  # [max_episodes_per_phase]
-    lengths: jax.Array  # [max_episodes_per_phase]
-
-
-@struct.dataclass
 class DynaState:
     """Everything one run carries (a pytree; PRNG key inside)."""
 
@@ -157,7 +144,6 @@ class PhaseStats:
     """
 
     step: jax.Array  # real steps taken at the end of the phase
-    rollout_length: jax.Array  # K of the planning that preceded this phase's real steps
     num_episodes: jax.Array  # episodes that ended in this phase
     mean_return: jax.Array  # J: mean return of those episodes
     mean_length: jax.Array
@@ -167,49 +153,58 @@ class PhaseStats:
     model_epochs: jax.Array
     model_validation_loss: jax.Array
     real_updates: jax.Array  # gradient updates from D in this phase
-    synthetic_updates: jax.Array  # gradient updates from D' in the preceding planning
+    # bool: every loss of the phase's updates, the agent's and the model's parameters and
+    # the model's validation loss are finite (False: the run diverged)
+    finite: jax.Array
+
+
+@struct.dataclass
+class PlanStats:
+    """What one planning reports (scalars; the batch axis under `vmap`)."""
+
+    rollout_length: jax.Array  # int32 K used: clipped to the cap, 0 before any phase
+    synthetic_updates: jax.Array  # int32 gradient updates from D' (P, or 0 if no planning)
+
+
+class PhaseKeys(NamedTuple):
+    """The keys one phase draws from the run's key (`phase_keys`)."""
+
+    next: jax.Array  # the run's key after the phase
+    real: jax.Array  # the P real steps (exploration, autoreset, minibatches)
+    train: jax.Array  # model training
+    statistics: jax.Array  # the model-error rollouts
+    evaluation: jax.Array  # the learning-curve evaluation
+
+
+def phase_keys(key: jax.Array) -> PhaseKeys:
+    """How `Dyna.phase` splits the run's key (public, so benchmarks can reuse it)."""
+    return PhaseKeys(*jax.random.split(key, 5))
 
 
 class Dyna(NamedTuple):
-    """The pure functions of a Dyna-DQN run (see `make_dyna`)."""
+    """The pure functions of a Dyna-DQN run (see `make_dyna`), and its parts."""
 
     init: Callable  # (key, env_params) -> DynaState
-    run_phase: Callable  # (state, rollout_length) -> (state, PhaseStats)
-    plan: Callable  # (state, rollout_length) -> (state, synthetic_updates)
+    phase: Callable  # (state) -> (state, PhaseStats)
+    plan: Callable  # (state, rollout_length) -> (state, PlanStats)
     evaluate: Callable  # (state, key, num_episodes) -> mean greedy return
-    run: Callable  # (key, env_params, rollout_lengths [N/P]) -> (state, PhaseStats [N/P], score)
+    # (key, env_params, rollout_lengths [N/P]) -> (state, PhaseStats [N/P], PlanStats [N/P], score)
+    run: Callable
+    dqn: DQN  # the agent's functions
+    model: Model  # the dynamics model's functions
     config: DynaConfig
     env: Environment
 
 
-def _empty_log(config: DynaConfig, obs_size: int, initial_obs) -> EpisodeLog:
-    m = config.max_episodes_per_phase
-    zero = jnp.zeros((), jnp.float32)
-    return EpisodeLog(
-        current_return=zero,
-        current_length=jnp.zeros((), jnp.int32),
-        current_initial_obs=initial_obs,
-        count=jnp.zeros((), jnp.int32),
-        return_sum=zero,
-        length_sum=zero,
-        initial_obs=jnp.zeros((m, obs_size), jnp.float32),
-        returns=jnp.zeros((m,), jnp.float32),
-        lengths=jnp.zeros((m,), jnp.float32),
-    )
+def _all_finite(tree_) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree_)]))
 
 
-def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool = True) -> Dyna:
-    """Build the pure functions of a Dyna-DQN run of ``env`` under ``config``.
-
-    ``compact_model_vmap``: under `jax.vmap`, train each phase's models with the batching
-    rule that runs an epoch only on the runs still training (`rlmeta.model.make_model`);
-    False steps every run until the batch's slowest stops (the plain vmap). A speed
-    switch: per run the arithmetic is the same, though batched kernels may round
-    differently (see `rlmeta.model.make_model`).
-    """
+def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
+    """Build the pure functions of a Dyna-DQN run of ``env`` under ``config``."""
     obs_size, num_actions = env.observation_size, env.num_actions
     dqn = make_dqn(config.dqn, obs_size, num_actions)
-    model = make_model(config.model, obs_size, num_actions, compact_vmap=compact_model_vmap)
+    model = make_model(config.model, obs_size, num_actions)
     P = config.phase_steps
     max_k = config.max_rollout_length
 
@@ -225,7 +220,7 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
             model=model.init(k_model),
             real=replay.init(config.total_steps, obs_size),
             synthetic=replay.init(P, obs_size),
-            episodes=_empty_log(config, obs_size, obs),
+            episodes=episodes.empty(config.max_episodes_per_phase, obs),
             key=k_run,
             step=jnp.zeros((), jnp.int32),
             phase=jnp.zeros((), jnp.int32),
@@ -237,14 +232,14 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
     def plan(state: DynaState, rollout_length):
         """Empty D', then P model steps of rollouts of length K, one update after each.
 
-        Returns ``(state, synthetic_updates)``: P if planning ran, else 0 (K = 0, or no
-        model yet because no phase has completed: then the agent is unchanged and D' is
-        left empty).
+        Rollouts start at states drawn uniformly from D and restart after K steps or a
+        predicted terminal. Returns ``(state, PlanStats)``. Without a model yet (no phase
+        completed) the agent is unchanged and D' is left empty.
         """
         k = jnp.clip(jnp.asarray(rollout_length, jnp.int32), 0, max_k)
         # Branch on K alone: when the caller passes K unbatched, the cond survives vmap and
         # a K = 0 batch skips all synthetic work. `phase` is per-run (batched), so "no
-        # model yet" only masks the updates inside the branch.
+        # model yet" only masks the result inside the branch.
         has_model = state.phase > 0
         key, plan_key = jax.random.split(state.key)
         real, model_state = state.real, state.model  # read-only here
@@ -298,14 +293,15 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
         )
         state = state.replace(agent=agent, synthetic=synthetic, key=key)
         active = jnp.logical_and(k > 0, has_model)
-        return state, jnp.where(active, P, 0).astype(jnp.int32)
+        stats = PlanStats(rollout_length=jnp.where(has_model, k, 0).astype(jnp.int32),
+                          synthetic_updates=jnp.where(active, P, 0).astype(jnp.int32))
+        return state, stats
 
     # ---- acting: P real steps, one update from D after each ------------------------
 
-    def real_phase(state: DynaState, phase_key) -> DynaState:
+    def real_steps(state: DynaState, key):
+        """P real steps, one update from D after each: ``(state, all losses finite)``."""
         params = state.env_params
-        m = config.max_episodes_per_phase
-
         capacity = state.real.data.shape[0]
 
         def step_draws(step_key, index):
@@ -317,7 +313,7 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
                     replay.indices_for_size(k_sample, config.dqn.batch_size, size))
 
         def body(carry, draws):
-            agent, real, env_state, obs, step, log = carry
+            agent, real, env_state, obs, step, log, finite = carry
             explore, (key_step, reset), batch_rows = draws
             epsilon = linear_schedule(
                 step, config.epsilon_start, config.epsilon_end,
@@ -331,78 +327,37 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
                 real, Transition(obs, action, reward, info["final_observation"], terminated)
             )
             batch = replay.unpack(jnp.take(real.data, batch_rows, axis=0), obs_size)
-            agent, _ = dqn.update(agent, batch)
-
-            # Episode bookkeeping for the phase statistics.
+            agent, loss = dqn.update(agent, batch)
             done = jnp.logical_or(terminated, truncated)
-            ret = log.current_return + reward
-            length = log.current_length + 1
-            slot = jnp.minimum(log.count, m - 1)
-            record = jnp.logical_and(done, log.count < m)
-
-            def write(table, value):
-                return table.at[slot].set(jnp.where(record, value, table[slot]))
-
-            log = EpisodeLog(
-                current_return=jnp.where(done, 0.0, ret),
-                current_length=jnp.where(done, 0, length),
-                current_initial_obs=jnp.where(
-                    done, info["initial_observation"].astype(jnp.float32),
-                    log.current_initial_obs,
-                ),
-                count=log.count + done,
-                return_sum=log.return_sum + jnp.where(done, ret, 0.0),
-                length_sum=log.length_sum + jnp.where(done, length, 0),
-                initial_obs=write(log.initial_obs, log.current_initial_obs),
-                returns=write(log.returns, ret),
-                lengths=write(log.lengths, length.astype(jnp.float32)),
-            )
+            log = episodes.record_step(log, reward, done, info["initial_observation"])
+            finite = jnp.logical_and(finite, jnp.isfinite(loss))
             next_obs = next_obs.astype(jnp.float32)
-            return (agent, real, env_state, next_obs, step + 1, log), None
+            return (agent, real, env_state, next_obs, step + 1, log, finite), None
 
-        log = state.episodes
-        log = log.replace(count=jnp.zeros_like(log.count), return_sum=jnp.zeros_like(log.return_sum),
-                          length_sum=jnp.zeros_like(log.length_sum))
-        carry = (state.agent, state.real, state.env_state, state.obs, state.step, log)
-        draws = jax.vmap(step_draws)(jax.random.split(phase_key, P), jnp.arange(P))
-        (agent, real, env_state, obs, step, log), _ = jax.lax.scan(body, carry, draws)
-        return state.replace(agent=agent, real=real, env_state=env_state, obs=obs,
-                             step=step, episodes=log)
+        carry = (state.agent, state.real, state.env_state, state.obs, state.step,
+                 episodes.start_phase(state.episodes), jnp.ones((), bool))
+        draws = jax.vmap(step_draws)(jax.random.split(key, P), jnp.arange(P))
+        (agent, real, env_state, obs, step, log, finite), _ = jax.lax.scan(body, carry, draws)
+        state = state.replace(agent=agent, real=real, env_state=env_state, obs=obs,
+                              step=step, episodes=log)
+        return state, finite
 
     # ---- statistics -----------------------------------------------------------------
 
     def model_errors(state: DynaState, key):
-        """Signed mean (model - real) return and length over the phase's recorded episodes.
-
-        Each recorded episode is replayed in the model from its real initial observation
-        under the current policy (epsilon = rollout_epsilon), up to the episode step limit
-        or a predicted terminal, all episodes in one batched rollout.
-        """
-        log = state.episodes
-        limit = state.env_params.max_steps_in_episode
+        """Signed mean (model - real) return and length of the phase's recorded episodes,
+        replayed in the model under the current policy (epsilon = rollout_epsilon)."""
         m = config.max_episodes_per_phase
-        valid = jnp.arange(m) < jnp.minimum(log.count, m)
 
-        def body(carry, step_key):
-            obs, alive, ret, length = carry
-            keys = jax.random.split(step_key, m)
+        def rollout_step(step_key, obs):
             action = jax.vmap(dqn.act, in_axes=(None, 0, 0, None))(
-                state.agent.params, keys, obs, config.rollout_epsilon
+                state.agent.params, jax.random.split(step_key, m), obs, config.rollout_epsilon
             )
             next_obs, reward, logit = model.predict(state.model, obs, action)
-            ret = ret + jnp.where(alive, reward, 0.0)
-            length = length + alive
-            alive = jnp.logical_and(alive, logit <= 0.0)
-            return (next_obs, alive, ret, length), None
+            return next_obs, reward, logit > 0.0
 
-        carry = (log.initial_obs, jnp.ones((m,), bool), jnp.zeros((m,)), jnp.zeros((m,)))
-        (_, _, pred_return, pred_length), _ = jax.lax.scan(
-            body, carry, jax.random.split(key, limit)
-        )
-        n = jnp.maximum(jnp.sum(valid), 1)
-        return_error = jnp.sum(jnp.where(valid, pred_return - log.returns, 0.0)) / n
-        length_error = jnp.sum(jnp.where(valid, pred_length - log.lengths, 0.0)) / n
-        return return_error, length_error
+        return episodes.model_errors(state.episodes, rollout_step, key,
+                                     state.env_params.max_steps_in_episode)
 
     def evaluate(state: DynaState, key, num_episodes: int):
         """Mean return of ``num_episodes`` greedy (epsilon = 0) episodes in the run's env.
@@ -431,37 +386,27 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
 
         return jnp.mean(jax.vmap(episode)(jax.random.split(key, num_episodes)))
 
-    def run_phase(state: DynaState, rollout_length):
-        """Plan with K (skipped before the first phase), then P real steps, train the
-        model, and return ``(state, PhaseStats)`` of this phase."""
-        k_used = jnp.where(state.phase > 0, jnp.clip(rollout_length, 0, max_k), 0)
-        state, synthetic_updates = plan(state, rollout_length)
-        key, phase_key, train_key, stats_key, eval_key = jax.random.split(state.key, 5)
+    def phase(state: DynaState):
+        """P real steps with their updates, then train the model on D: ``(state,
+        PhaseStats)`` of this phase (its statistics, model errors, learning-curve point)."""
+        keys = phase_keys(state.key)
         updates_before = state.agent.num_updates
-        state = real_phase(state, phase_key)
-        model_state, info = model.train(state.model, state.real, train_key)
-        state = state.replace(model=model_state, key=key, phase=state.phase + 1)
-        log = state.episodes
-        count = log.count.astype(jnp.float32)
-        return_error, length_error = model_errors(state, stats_key)
-        fresh = jnp.stack([
-            log.return_sum / jnp.maximum(count, 1.0),
-            log.length_sum / jnp.maximum(count, 1.0),
-            return_error,
-            length_error,
-        ])
-        # A phase in which no episode ended reuses the previous values (SPEC 3).
-        current = jnp.where(log.count > 0, fresh, state.last)
+        state, losses_finite = real_steps(state, keys.real)
+        model_state, info = model.train(state.model, state.real, keys.train)
+        state = state.replace(model=model_state, key=keys.next, phase=state.phase + 1)
+        return_error, length_error = model_errors(state, keys.statistics)
+        current = episodes.statistics(state.episodes, return_error, length_error, state.last)
         state = state.replace(last=current)
         eval_return = (
-            evaluate(state, eval_key, config.curve_eval_episodes)
+            evaluate(state, keys.evaluation, config.curve_eval_episodes)
             if config.curve_eval_episodes > 0
             else jnp.float32(jnp.nan)
         )
+        finite = jnp.logical_and(losses_finite, _all_finite(
+            (state.agent.params, state.model.params, info.validation_loss, current)))
         stats = PhaseStats(
             step=state.step,
-            rollout_length=k_used.astype(jnp.int32),
-            num_episodes=log.count,
+            num_episodes=state.episodes.count,
             mean_return=current[0],
             mean_length=current[1],
             return_error=current[2],
@@ -470,26 +415,29 @@ def make_dyna(env: Environment, config: DynaConfig, *, compact_model_vmap: bool 
             model_epochs=info.epochs,
             model_validation_loss=info.validation_loss,
             real_updates=state.agent.num_updates - updates_before,
-            synthetic_updates=synthetic_updates,
+            finite=finite,
         )
         return state, stats
 
     def run(key, env_params, rollout_lengths):
-        """A whole run: decisions follow ``rollout_lengths`` ``[N/P]`` int.
+        """A whole run: after phase i, decision i sets K = ``rollout_lengths[i]``.
 
-        Returns ``(final_state, PhaseStats with a leading [N/P] axis, score)`` where the
+        Returns ``(final_state, PhaseStats [N/P], PlanStats [N/P], score)`` where the
         score is the mean greedy return over ``final_eval_episodes`` episodes.
         """
         rollout_lengths = jnp.asarray(rollout_lengths, jnp.int32)
         chex.assert_shape(rollout_lengths, (config.num_phases,))
         init_key, eval_key = jax.random.split(key)
-        state = init(init_key, env_params)
-        # run_phase i plans with decision i-1's K (nothing before the first phase).
-        previous = jnp.concatenate([jnp.zeros((1,), jnp.int32), rollout_lengths[:-1]])
-        state, stats = jax.lax.scan(run_phase, state, previous)
-        state, _ = plan(state, rollout_lengths[-1])
-        score = evaluate(state, eval_key, config.final_eval_episodes)
-        return state, stats, score
 
-    return Dyna(init=init, run_phase=run_phase, plan=plan, evaluate=evaluate, run=run,
-                config=config, env=env)
+        def decision(state, k):
+            state, phase_stats = phase(state)
+            state, plan_stats = plan(state, k)
+            return state, (phase_stats, plan_stats)
+
+        state, (phase_stats, plan_stats) = jax.lax.scan(
+            decision, init(init_key, env_params), rollout_lengths)
+        score = evaluate(state, eval_key, config.final_eval_episodes)
+        return state, phase_stats, plan_stats, score
+
+    return Dyna(init=init, phase=phase, plan=plan, evaluate=evaluate, run=run, dqn=dqn,
+                model=model, config=config, env=env)

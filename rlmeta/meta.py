@@ -2,8 +2,9 @@
 
 Meta-MDP: one meta-episode is one Dyna-DQN run. Decision i (after phase i) sees
 ``features(stats_i, K, ...)``, picks UP / DOWN / NOOP on the rollout length K (K starts at
-0) and receives ``J_{i+1} - J_i``; the last decision receives ``score - J_{N/P}``, so the
-undiscounted meta-return telescopes to ``score - J_1``.
+0; capped at the inner config's ``max_rollout_length``), then the run plans with the new
+K, and the decision receives ``J_{i+1} - J_i``; the last decision receives
+``score - J_{N/P}``, so the undiscounted meta-return telescopes to ``score - J_1``.
 
 The metareasoner is a double DQN (the same kernel as the inner agent) acting on a batch
 of B meta-states at once. `make_meta_trainer` returns a pure function that plays one
@@ -25,7 +26,7 @@ from rlmeta import buffer as replay
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
-from rlmeta.dyna import Dyna, PhaseStats
+from rlmeta.dyna import Dyna, PhaseStats, PlanStats
 from rlmeta.parallel import shard_runs
 
 UP, DOWN, NOOP = 0, 1, 2
@@ -33,7 +34,7 @@ NUM_META_ACTIONS = 3
 NUM_FEATURES = 5
 
 
-def apply_action(rollout_length, action, max_rollout_length: int = 32):
+def apply_action(rollout_length, action, max_rollout_length: int):
     """UP: K <- min(cap, ceil(1.5 K)) if K > 0 else 1; DOWN: floor(K / 2) if K > 1 else 0."""
     k = jnp.asarray(rollout_length, jnp.int32)
     up = jnp.where(k > 0, jnp.minimum(max_rollout_length, (3 * k + 1) // 2), 1)
@@ -42,7 +43,7 @@ def apply_action(rollout_length, action, max_rollout_length: int = 32):
 
 
 def features(stats: PhaseStats, rollout_length, total_steps: int, episode_limit: int,
-             max_rollout_length: int = 32) -> jax.Array:
+             max_rollout_length: int) -> jax.Array:
     """The normalised meta-state ``[5]``: remaining budget (N - t) / N, K / cap, and J,
     return error, length error each divided by the episode step limit."""
     scale = float(episode_limit)
@@ -119,6 +120,7 @@ class MetaEpisodes:
     actions: jax.Array  # [B, D]
     rewards: jax.Array  # [B, D] (unscaled: J differences)
     stats: PhaseStats  # [B, D] each phase's statistics (learning curves)
+    plans: PlanStats  # [B, D] each decision's planning
 
 
 class MetaTrainer(NamedTuple):
@@ -152,7 +154,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         )
 
     feats = jax.vmap(lambda s, k: features(s, k, inner.total_steps, episode_limit, cap))
-    run_phase = shard_runs(dyna.run_phase, (0, 0), mesh)
+    phase = shard_runs(dyna.phase, (0,), mesh)
     plan = shard_runs(dyna.plan, (0, 0), mesh)
     num_eval = inner.final_eval_episodes
     evaluate = shard_runs(lambda s, k: dyna.evaluate(s, k, num_eval), (0, 0), mesh)
@@ -176,52 +178,60 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
     def play(meta: MetaState, run_keys, env_params, epsilon, learn_flag=True):
         """Play B = ``len(run_keys)`` meta-episodes; learn from them if ``learn_flag``.
 
+        Each decision is phase -> decide -> plan: the B runs take a phase, the
+        metareasoner sees the phase's features (completing the previous decision's
+        transition, from which it learns), picks the actions, and the runs plan with
+        the new K. After the last decision's planning the runs are scored, which
+        completes the last (terminal) transition.
+
         ``learn_flag`` may be a traced bool: training and the frozen evaluation of the
         metareasoner then share one compiled program (a ``lax.cond`` skips the learning).
-
-        ``env_params`` is one params object (shared) — every run trains on it.
+        ``env_params`` is one params object (shared): every run trains on it.
         """
         b = run_keys.shape[0]
         chex.assert_shape(run_keys, (b, 2))
         init_keys, eval_keys = jax.vmap(jax.random.split, out_axes=1)(run_keys)
-        states = init_runs(init_keys, env_params)
-        states, stats = run_phase(states, jnp.zeros((b,), jnp.int32))
-        k = jnp.zeros((b,), jnp.int32)
-        obs = feats(stats, k)
 
-        def decide(carry, i):
-            meta, states, stats, k, obs = carry
+        def learn_from(meta, transitions, key, flag):
+            agent, buf = jax.lax.cond(
+                flag, lambda a, r: learn(a, r, transitions, key),
+                lambda a, r: (a, r), meta.agent, meta.replay)
+            return meta.replace(agent=agent, replay=buf)
+
+        def decision(carry, i):
+            # pending: decision i-1's (obs, action, J, learn key), completed by this phase.
+            meta, states, k, pending = carry
+            states, stats = phase(states)
+            obs = feats(stats, k)
+            prev_obs, prev_action, prev_j, prev_key = pending
+            meta = learn_from(meta, Transition(prev_obs, prev_action,
+                                               (stats.mean_return - prev_j) * reward_scale,
+                                               obs, jnp.zeros((b,), jnp.float32)),
+                              prev_key, jnp.logical_and(learn_flag, i > 0))
             key, act_key, learn_key = jax.random.split(meta.key, 3)
             actions = jax.vmap(dqn.act, in_axes=(None, 0, 0, None))(
                 meta.agent.params, jax.random.split(act_key, b), obs, epsilon
             )
-            k_next = apply_action(k, actions, cap)
-            last = i == num_decisions - 1
+            k = apply_action(k, actions, cap)
+            states, planned = plan(states, k)
+            meta = meta.replace(key=key)
+            pending = (obs, actions, stats.mean_return, learn_key)
+            return (meta, states, k, pending), (stats, planned, actions, stats.mean_return)
 
-            def step_phase(states):
-                states, new_stats = run_phase(states, k_next)
-                return states, new_stats, new_stats.mean_return, jnp.full((b,), jnp.nan)
-
-            def finish(states):
-                states, _ = plan(states, k_next)
-                score = evaluate(states, eval_keys)
-                return states, stats, score, score
-
-            states, new_stats, next_j, score = jax.lax.cond(last, finish, step_phase, states)
-            reward = next_j - stats.mean_return
-            next_obs = feats(new_stats, k_next)
-            transitions = Transition(obs, actions, reward * reward_scale, next_obs,
-                                     jnp.full((b,), last, jnp.float32))
-            agent, buf = jax.lax.cond(
-                learn_flag, lambda a, r: learn(a, r, transitions, learn_key),
-                lambda a, r: (a, r), meta.agent, meta.replay)
-            meta = meta.replace(agent=agent, replay=buf, key=key)
-            out = (k_next, actions, reward, score, stats)
-            return (meta, states, new_stats, k_next, next_obs), out
-
-        (meta, _, _, _, _), (ks, actions, rewards, scores, per_stats) = jax.lax.scan(
-            decide, (meta, states, stats, k, obs), jnp.arange(num_decisions)
-        )
+        zeros = jnp.zeros((b,), jnp.int32)
+        pending = (jnp.zeros((b, NUM_FEATURES), jnp.float32), zeros,
+                   jnp.zeros((b,), jnp.float32), meta.key)
+        carry = (meta, init_runs(init_keys, env_params), zeros, pending)
+        (meta, states, k, pending), (per_stats, plans, actions, js) = jax.lax.scan(
+            decision, carry, jnp.arange(num_decisions))
+        score = evaluate(states, eval_keys)
+        # The last decision's transition is terminal: its reward is score - J_{N/P}
+        # (its next state is never bootstrapped from; the last features stand in).
+        last_obs, last_action, last_j, last_key = pending
+        meta = learn_from(meta, Transition(last_obs, last_action, (score - last_j) * reward_scale,
+                                           last_obs, jnp.ones((b,), jnp.float32)),
+                          last_key, learn_flag)
+        rewards = jnp.concatenate([js[1:] - js[:-1], (score - last_j)[None]])  # [D, B]
         episodes = meta.episodes + b
         # Copy the target whenever the count crosses a multiple of target_copy_episodes.
         period = config.target_copy_episodes
@@ -232,11 +242,12 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         meta = meta.replace(episodes=episodes)
         swap = lambda x: jnp.swapaxes(x, 0, 1)
         result = MetaEpisodes(
-            score=scores[-1],
-            rollout_lengths=swap(ks),
+            score=score,
+            rollout_lengths=swap(plans.rollout_length),
             actions=swap(actions),
             rewards=swap(rewards),
             stats=jax.tree.map(swap, per_stats),
+            plans=jax.tree.map(swap, plans),
         )
         return meta, result
 

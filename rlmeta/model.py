@@ -20,10 +20,10 @@ Choices SPEC leaves open (also in docs/protocol.md):
   (sum of the three losses) is higher than the previous epoch's (the first epoch is
   compared with the warm-started model's loss) and keeps the model from before that
   epoch; at most ``max_epochs`` epochs.
-- Under `jax.vmap`, `train` uses its own batching rule (`jax.custom_batching.custom_vmap`):
-  each epoch runs only on the runs still training, 4 lanes at a time (or on the whole
-  batch while more than 3/4 of it is training), instead of every run stepping until the
-  batch's slowest stops (benchmarks/README.md, "Model training under vmap").
+- Under `jax.vmap`, the early-stopping loop is `rlmeta.compaction.while_loop`: each
+  epoch runs only on the runs still training, 4 lanes at a time (or on the whole batch
+  while more than 3/4 of it is training), instead of every run stepping until the
+  batch's slowest stops (``ModelConfig.compaction``).
 """
 
 from __future__ import annotations
@@ -38,8 +38,10 @@ import optax
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import compaction
 from rlmeta import tree
 from rlmeta.buffer import Transition
+from rlmeta.compaction import CompactionConfig
 from rlmeta.networks import MLP
 
 VALIDATION_EVERY = 5  # every fifth transition validates: the 80/20 split
@@ -91,6 +93,8 @@ class ModelConfig:
       batch_size: minibatch size.
       max_epochs: cap on epochs per training (early stopping usually ends sooner).
       validation_chunk: rows per step of the validation pass (memory/speed only).
+      compaction: how training batches under `jax.vmap` (speed only; see
+        `rlmeta.compaction`).
     """
 
     delta_hidden: tuple[int, ...] = (32, 16)
@@ -100,6 +104,7 @@ class ModelConfig:
     batch_size: int = 32
     max_epochs: int = 30
     validation_chunk: int = 1000
+    compaction: CompactionConfig = CompactionConfig()
 
     def __post_init__(self):
         if self.max_epochs < 1 or self.batch_size < 1 or self.validation_chunk < 1:
@@ -155,31 +160,19 @@ class Model(NamedTuple):
     init: Callable  # (key) -> ModelState
     predict: Callable  # (state, obs [..., n], action [...]) -> (next_obs, reward, terminal_logit)
     loss: Callable  # (params, normalizer, batch Transition [B, ...]) -> scalar
+    # (params, opt_state, normalizer, batch Transition [B, ...]) -> (params, opt_state): one
+    # minibatch step of training
+    update: Callable
     train: Callable  # (state, buffer BufferState, key) -> (state, TrainInfo)
 
 
-def make_model(config: ModelConfig, obs_size: int, num_actions: int,
-               compact_vmap: bool = True, compact_lanes: int = 4,
-               full_width_above: float = 0.75) -> Model:
+def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
     """Build the model's pure functions for ``obs_size`` observations, ``num_actions``.
 
-    ``train(state, buf, key)`` works on one run. Under `jax.vmap` with ``compact_vmap``
-    (the default) it uses a batching rule (`jax.custom_batching.custom_vmap`) that runs
-    each epoch only on the runs still training, ``compact_lanes`` runs at a time, except
-    while more than ``full_width_above`` of the batch is still training: then the epoch
-    runs on the whole batch at once (wide batched kernels cost less per run than 4-lane
-    ones on large buffers: 0.24 vs 0.35 s per run-epoch at D = 140k, B = 32), as the
-    plain vmap does. ``full_width_above=1.0`` always compacts. Per run it computes what a
-    plain ``vmap`` (``compact_vmap=False``, which steps every run until the slowest stops)
-    computes, up to the rounding of batched kernels, which differs with the number of runs
-    sharing them. Under nested vmaps only the innermost uses the rule (and the outer one
-    batches its whole-batch-or-chunks `cond` into a select that runs both: nest the batch
-    axes into one instead).
+    Every function works on one run; the caller `vmap`s over runs. Under `jax.vmap`,
+    `train`'s early-stopping loop runs an epoch only on the runs still training
+    (`rlmeta.compaction.while_loop`, set by ``config.compaction``).
     """
-    if compact_lanes < 1:
-        raise ValueError(f"compact_lanes must be >= 1, got {compact_lanes}")
-    if not 0.0 <= full_width_above <= 1.0:
-        raise ValueError(f"full_width_above must be in [0, 1], got {full_width_above}")
     nets = {
         "delta": MLP(config.delta_hidden, obs_size, layer_norm=True),
         "terminal": MLP(config.terminal_hidden, 1, layer_norm=True),
@@ -223,6 +216,12 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
 
     def loss(params, normalizer, batch):
         return jnp.mean(per_sample_loss(params, normalizer, batch))
+
+    def update(params, opt_state, normalizer, batch: Transition):
+        """One Adam step on the minibatch's mean loss: ``(params, opt_state)``."""
+        grads = jax.grad(loss)(params, normalizer, batch)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
 
     def _normalizer(buf: replay.BufferState) -> Normalizer:
         rows = replay.unpack(buf.data, obs_size)
@@ -295,9 +294,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
             # ... re-shuffled each epoch by a random affine bijection of positions.
             pos = _affine_permute(pos, num_train, epoch_bijection)
             rows = jnp.take(context.data, train_index(context.order[pos]), axis=0)
-            grads = jax.grad(loss)(params, context.normalizer, replay.unpack(rows, obs_size))
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            return optax.apply_updates(params, updates), opt_state
+            return update(params, opt_state, context.normalizer, replay.unpack(rows, obs_size))
 
         num_batches = (num_train + batch_size - 1) // batch_size
         new_params, new_opt = jax.lax.fori_loop(
@@ -319,69 +316,9 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int,
                          initial_validation_loss=initial_loss)
         return ModelState(carry.params, carry.opt_state, context.normalizer), info
 
-    def train_one(state: ModelState, buf: replay.BufferState, key):
+    def train(state: ModelState, buf: replay.BufferState, key):
         context, carry, initial_loss = _start(state, buf, key)
-        carry = jax.lax.while_loop(_training, lambda c: _epoch(context, c), carry)
+        carry = compaction.while_loop(_training, _epoch, context, carry, config.compaction)
         return _finish(context, carry, initial_loss)
 
-    def train_batched(axis_size: int, in_batched, state, buf, key):
-        """The vmap rule of `train`: each epoch runs on the runs still training only.
-
-        A plain vmap of `train_one` turns its while_loop into one loop that steps every
-        run until the slowest stops (the stopped ones masked): the batch pays for
-        ``B * max(epochs)`` epochs. Here each epoch gathers the runs still training,
-        ``compact_lanes`` at a time, runs the epoch on them and scatters the results
-        back, so the cost follows the number of runs still training. On CPU a vmapped
-        epoch cost about the same per run at 4 lanes as at 16 at D = 40k, but 1.5x more
-        at 4 lanes than at 32 at D = 140k (benchmarks/README.md), so while more than
-        ``full_width_above`` of the runs train, the epoch runs on the whole batch
-        instead (stopped runs masked, as in the plain vmap). Per run the arithmetic is
-        `train_one`'s (batched kernels may round differently with the number of lanes).
-        """
-        args = jax.tree.map(
-            lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
-            tuple(in_batched), (state, buf, key),
-        )
-        context, carry, initial_loss = jax.vmap(_start)(*args)
-        lanes = min(compact_lanes, axis_size)
-        num_slots = -(-axis_size // lanes) * lanes
-        vmapped_epoch = jax.vmap(_epoch)
-
-        def epoch_of_active(carry, active):
-            # Runs still training first (stable order); padding slots hold `axis_size`.
-            order = jnp.argsort(~active, stable=True).astype(jnp.int32)
-            order = jnp.concatenate(
-                [order, jnp.full((num_slots - axis_size,), axis_size, jnp.int32)])
-
-            def chunk(c, carry):
-                idx = jax.lax.dynamic_slice_in_dim(order, c * lanes, lanes)  # [lanes] run ids
-                src = jnp.minimum(idx, axis_size - 1)
-                take = lambda t: jax.tree.map(lambda x: x[src], t)
-                new = vmapped_epoch(take(context), take(carry))
-                # Padding slots and stopped runs write out of range: dropped.
-                dst = jnp.where(jnp.logical_and(idx < axis_size, active[src]), idx, axis_size)
-                return jax.tree.map(lambda x, y: x.at[dst].set(y, mode="drop"), carry, new)
-
-            num_chunks = (jnp.sum(active) + lanes - 1) // lanes
-            return jax.lax.fori_loop(0, num_chunks, chunk, carry)
-
-        def epoch_of_all(carry, active):
-            # The whole batch at once (plain-vmap style); stopped runs keep their state.
-            return tree.select(active, vmapped_epoch(context, carry), carry)
-
-        def epoch(carry):
-            active = jax.vmap(_training)(carry)
-            wide = jnp.sum(active) > full_width_above * axis_size
-            return jax.lax.cond(wide, epoch_of_all, epoch_of_active, carry, active)
-
-        carry = jax.lax.while_loop(lambda c: jnp.any(jax.vmap(_training)(c)), epoch, carry)
-        out = jax.vmap(_finish)(context, carry, initial_loss)
-        return out, jax.tree.map(lambda _: True, out)
-
-    if compact_vmap:
-        train = jax.custom_batching.custom_vmap(train_one)
-        train.def_vmap(train_batched)
-    else:
-        train = train_one
-
-    return Model(init=init, predict=predict, loss=loss, train=train)
+    return Model(init=init, predict=predict, loss=loss, update=update, train=train)

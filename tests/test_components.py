@@ -22,6 +22,7 @@ from rlmeta.dqn import (
 )
 from rlmeta.envs import make
 from rlmeta.envs.core import autoreset_draws, step_autoreset, step_autoreset_presampled
+from rlmeta.compaction import CompactionConfig
 from rlmeta.model import ModelConfig, make_model
 from rlmeta.networks import MLP
 
@@ -223,14 +224,14 @@ def test_model_learns_linear_dynamics_and_early_stops():
 
 @pytest.mark.parametrize(
     "compact",
-    [dict(compact_vmap=False), dict(compact_lanes=2, full_width_above=0.7)],
+    [CompactionConfig(enabled=False), CompactionConfig(lanes=2, full_width_above=0.7)],
     ids=["plain-vmap", "wide-then-compact-2-lanes"])
 def test_model_early_stopping_is_per_run_under_vmap(compact):
     """Runs of one vmapped training stop at their own epochs and equal solo training,
     with the plain vmap and with the batching rule: whole-batch epochs while all 3 runs
     train (3 > 0.7 x 3), then chunks of 2 lanes, so runs change lanes as they stop."""
-    config = ModelConfig(max_epochs=100)
-    model = make_model(config, 2, 3, **compact)
+    config = ModelConfig(max_epochs=100, compaction=compact)
+    model = make_model(config, 2, 3)
     bufs = [_linear_system_buffer(jax.random.PRNGKey(i), 1000, noise=0.1 * (i + 1))[0]
             for i in range(3)]
     buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
@@ -255,8 +256,8 @@ def test_model_compact_rule_broadcasts_unbatched_arguments():
             for i in range(3)]
     buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
     results = []
-    for kwargs in (dict(compact_vmap=False), dict(compact_lanes=2)):
-        model = make_model(ModelConfig(max_epochs=6), 2, 3, **kwargs)
+    for compaction in (CompactionConfig(enabled=False), CompactionConfig(lanes=2)):
+        model = make_model(ModelConfig(max_epochs=6, compaction=compaction), 2, 3)
         state = model.init(jax.random.PRNGKey(1))
         train = jax.jit(jax.vmap(model.train, in_axes=(None, 0, None)))
         results.append(train(state, buf, jax.random.PRNGKey(2)))
@@ -264,20 +265,24 @@ def test_model_compact_rule_broadcasts_unbatched_arguments():
     np.testing.assert_array_equal(plain_info.epochs, compact_info.epochs)
     assert np.asarray(plain_info.epochs).shape == (3,)
     chex.assert_trees_all_close(plain.params, compact.params, atol=1e-6)
-    with pytest.raises(ValueError, match="compact_lanes"):
-        make_model(ModelConfig(), 2, 3, compact_lanes=0)
+    with pytest.raises(ValueError, match="compaction.lanes"):
+        CompactionConfig(lanes=0)
     with pytest.raises(ValueError, match="full_width_above"):
-        make_model(ModelConfig(), 2, 3, full_width_above=1.5)
+        CompactionConfig(full_width_above=1.5)
 
 
 def test_schedules_hand_checked():
-    assert schedules.rollout_lengths("K=16", 3).tolist() == [16, 16, 16]
-    assert schedules.rollout_lengths("DEC", 5).tolist() == [32, 24, 16, 8, 0]
-    assert schedules.rollout_lengths("INC", 5).tolist() == [0, 8, 16, 24, 32]
-    assert schedules.rollout_lengths("INC-DEC", 5).tolist() == [0, 16, 32, 16, 0]
+    assert schedules.rollout_lengths("K=16", 3, 32).tolist() == [16, 16, 16]
+    assert schedules.rollout_lengths("DEC", 5, 32).tolist() == [32, 24, 16, 8, 0]
+    assert schedules.rollout_lengths("INC", 5, 32).tolist() == [0, 8, 16, 24, 32]
+    assert schedules.rollout_lengths("INC-DEC", 5, 32).tolist() == [0, 16, 32, 16, 0]
     # 15 decisions (MountainCar): 32 * 13/14 = 29.71 rounds to 30.
-    assert schedules.rollout_lengths("DEC", 15).tolist()[:3] == [32, 30, 27]
+    assert schedules.rollout_lengths("DEC", 15, 32).tolist()[:3] == [32, 30, 27]
+    # A lowered cap: the linear schedules span [0, cap], constants above it are clipped.
+    assert schedules.rollout_lengths("K=32", 3, 16).tolist() == [16, 16, 16]
+    assert schedules.rollout_lengths("K=16", 3, 16).tolist() == [16, 16, 16]
+    assert schedules.rollout_lengths("INC", 5, 16).tolist() == [0, 4, 8, 12, 16]
     with pytest.raises(ValueError, match="unknown schedule"):
         schedules.get("FAST")
     with pytest.raises(ValueError):
-        schedules.constant(33)
+        schedules.constant(-1)

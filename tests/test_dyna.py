@@ -46,16 +46,15 @@ def test_rollout_k5_matches_stepping_the_model_by_hand(mountaincar):
         phase=jnp.int32(1),  # pretend a phase has completed (a model exists)
     )
     plan = jax.jit(dyna.plan)
-    state, n = plan(state, 5)
-    assert int(n) == config.phase_steps
+    state, planned = plan(state, 5)
+    assert int(planned.synthetic_updates) == config.phase_steps
+    assert int(planned.rollout_length) == 5
     got = replay.unpack(state.synthetic.data, env.observation_size)
     obs = start
     steps = 0
     for t in range(config.phase_steps):
-        action = jnp.argmax(
-            dyna_q(dyna, state, obs)
-        )
-        next_obs, reward, logit = predict(dyna, state, obs, action)
+        action = jnp.argmax(dyna.dqn.q_values(state.agent.params, obs))
+        next_obs, reward, logit = dyna.model.predict(state.model, obs, action)
         np.testing.assert_array_equal(got.obs[t], obs)
         assert int(got.action[t]) == int(action)
         np.testing.assert_allclose(got.next_obs[t], next_obs, rtol=1e-6, atol=1e-7)
@@ -68,30 +67,18 @@ def test_rollout_k5_matches_stepping_the_model_by_hand(mountaincar):
     # No model yet (phase 0): the agent (update count, Adam moments) is unchanged and D'
     # is left empty, whatever the untrained model's rollouts did.
     before = state.replace(phase=jnp.int32(0))
-    after, n = plan(before, 5)
-    assert int(n) == 0 and int(after.synthetic.size) == 0
+    after, planned = plan(before, 5)
+    assert int(planned.synthetic_updates) == 0 and int(planned.rollout_length) == 0
+    assert int(after.synthetic.size) == 0
     chex.assert_trees_all_equal(after.agent, before.agent)
-
-
-def dyna_q(dyna, state, obs):
-    from rlmeta.dqn import make_dqn
-
-    dqn = make_dqn(dyna.config.dqn, dyna.env.observation_size, dyna.env.num_actions)
-    return dqn.q_values(state.agent.params, obs)
-
-
-def predict(dyna, state, obs, action):
-    from rlmeta.model import make_model
-
-    model = make_model(dyna.config.model, dyna.env.observation_size, dyna.env.num_actions)
-    return model.predict(state.model, obs, action)
 
 
 @pytest.fixture(scope="module")
 def batched_runs(mountaincar):
-    """Three seeds x mixed K in one vmapped, jitted computation (compiled once)."""
+    """Four seeds x mixed K in one vmapped, jitted computation (compiled once), under a
+    lowered cap on K (16): the K = 32 run plans with, and records, K = 16."""
     env, params = mountaincar
-    dyna = make_dyna(env, tiny_config())
+    dyna = make_dyna(env, tiny_config(max_rollout_length=16))
     traces = []
 
     def run(key, k):
@@ -105,27 +92,28 @@ def batched_runs(mountaincar):
 
 
 def test_mixed_k_batch_compiles_once_and_counts_updates(batched_runs):
-    dyna, _, _, ks, (state, stats, score), traces = batched_runs
+    dyna, _, _, ks, (state, stats, plans, score), traces = batched_runs
     assert len(traces) == 1
     p = dyna.config.phase_steps
-    synthetic = np.asarray(stats.synthetic_updates)  # [run, phase]
-    # Phase 1 has no model to plan with; afterwards K > 0 runs do P updates per plan.
-    expected = np.array([[0, 0, 0], [0, p, p], [0, p, p], [0, p, p]])
+    synthetic = np.asarray(plans.synthetic_updates)  # [run, decision]
+    # Every decision follows a phase (a model exists): K > 0 runs do P updates per plan.
+    expected = np.array([[0, 0, 0], [p, p, p], [p, p, p], [p, p, p]])
     np.testing.assert_array_equal(synthetic, expected)
     np.testing.assert_array_equal(np.asarray(stats.real_updates), p)
-    np.testing.assert_array_equal(np.asarray(stats.rollout_length)[:, 1], [0, 1, 16, 32])
-    # Total DQN updates = real + synthetic (+ the final plan's P for K > 0).
-    total = 3 * p + synthetic.sum(1) + np.where(np.asarray(ks) > 0, p, 0)
-    np.testing.assert_array_equal(np.asarray(state.agent.num_updates), total)
+    np.testing.assert_array_equal(np.asarray(plans.rollout_length), [[0] * 3, [1] * 3,
+                                                                      [16] * 3, [16] * 3])
+    np.testing.assert_array_equal(np.asarray(stats.finite), True)
+    # Total DQN updates = real + synthetic.
+    np.testing.assert_array_equal(np.asarray(state.agent.num_updates), 3 * p + synthetic.sum(1))
     assert np.all(np.isfinite(np.asarray(score)))
 
 
 def test_vmap_invariance_and_determinism(batched_runs):
     """Run i of the batch equals the same seed run alone; the same seed twice is equal."""
-    _, run, keys, ks, (state, stats, score), _ = batched_runs
+    _, run, keys, ks, (state, stats, _, score), _ = batched_runs
     solo = jax.jit(run)
     for i in [0, 2]:
-        s_alone, st_alone, sc_alone = solo(keys[i], ks[i])
+        s_alone, st_alone, _, sc_alone = solo(keys[i], ks[i])
         batched_i = jax.tree.map(lambda x: x[i], state.agent.params)
         chex.assert_trees_all_close(batched_i, s_alone.agent.params, atol=1e-6, rtol=1e-6)
         np.testing.assert_allclose(score[i], sc_alone, atol=1e-4)
@@ -137,7 +125,7 @@ def test_vmap_invariance_and_determinism(batched_runs):
 # test_different_seeds_are_different_runs lives in test_golden.py (it reuses that batch).
 
 
-def _check_small_run(env, params, state, stats, score):
+def _check_small_run(env, params, state, stats, plans, score):
     """Bookkeeping and sanity of one tiny run (3 phases of 200 steps, <= 3 model epochs)."""
     assert int(state.step) == 600 and int(state.phase) == 3
     assert int(state.real.size) == 600
@@ -157,16 +145,24 @@ def _check_small_run(env, params, state, stats, score):
 def test_small_end_to_end_mountaincar(mountaincar, batched_runs):
     """Every run of the mixed-K MountainCar batch (its program is compiled once, above)."""
     env, params = mountaincar
-    state, stats, score = batched_runs[4]
-    for i in range(score.shape[0]):
-        _check_small_run(env, params, *jax.tree.map(lambda x: x[i], (state, stats, score)))
+    out = batched_runs[4]
+    for i in range(out[-1].shape[0]):
+        _check_small_run(env, params, *jax.tree.map(lambda x: x[i], out))
 
 
-def test_small_end_to_end_acrobot():
+def test_small_end_to_end_acrobot_and_divergence_flag():
+    """A tiny Acrobot run; the same compiled run with a NaN link mass (non-finite
+    observations, Q-values and losses) flags every phase as not finite."""
     env, params = make("acrobot", "paper-test")
     dyna = make_dyna(env, tiny_config())
-    out = jax.jit(dyna.run)(jax.random.PRNGKey(0), params, jnp.array([0, 8, 4]))
+    run = jax.jit(dyna.run)
+    out = run(jax.random.PRNGKey(0), params, jnp.array([0, 8, 4]))
     _check_small_run(env, params, *out)
+    assert np.all(np.asarray(out[1].finite))
+    _, stats, _, _ = run(jax.random.PRNGKey(0), params.replace(link_mass_1=jnp.nan),
+                         jnp.array([0, 8, 4]))
+    np.testing.assert_array_equal(np.asarray(stats.finite), False)
+    assert run._cache_size() == 1
 
 
 def test_evaluate_is_greedy_and_deterministic(mountaincar):

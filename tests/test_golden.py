@@ -31,8 +31,8 @@ from rlmeta.envs import make  # noqa: E402
 from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden_run.json")
-# MountainCar paper-train, 3 phases of 200 steps, 3 seeds; decisions K = 0, 4, 16 (so
-# phases 2 and 3 plan with K = 0 and 4, and the final planning uses 16).
+# MountainCar paper-train, 3 phases of 200 steps, 3 seeds; decisions K = 0, 4, 16 (the
+# plannings after phases 1, 2 and 3; the last one precedes the final evaluation).
 SEEDS = (0, 1, 2)
 ROLLOUT_LENGTHS = (0, 4, 16)
 
@@ -47,8 +47,8 @@ def _checksums(tree) -> list[float]:
 
 
 def golden_batch(mesh=None):
-    """Run the golden batch: ``(final states, PhaseStats [3, phases], scores)``, on one
-    device, or split over ``mesh`` (`rlmeta.parallel.shard_runs`)."""
+    """Run the golden batch: ``(final states, PhaseStats [3, phases], PlanStats [3,
+    phases], scores)``, on one device, or split over ``mesh`` (`rlmeta.parallel.shard_runs`)."""
     env, params = make("mountaincar", "paper-train")
     dyna = make_dyna(env, tiny_config())
     keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
@@ -56,9 +56,11 @@ def golden_batch(mesh=None):
     return run(keys, params, jnp.asarray(ROLLOUT_LENGTHS, jnp.int32))
 
 
-def golden_record(state, stats, score) -> dict:
+def golden_record(state, stats, plans, score) -> dict:
     """Every recorded number of a golden batch (JSON-ready)."""
     record = {f: np.asarray(getattr(stats, f)).tolist() for f in stats.__dataclass_fields__}
+    record.update({"plan." + f: np.asarray(getattr(plans, f)).tolist()
+                   for f in plans.__dataclass_fields__})
     record["score"] = np.asarray(score).tolist()
     record["q_params"] = _checksums(state.agent.params)
     record["model_params"] = _checksums(state.model)
@@ -87,7 +89,7 @@ def test_golden_run_unchanged(batch):
 def test_different_seeds_are_different_runs(batch):
     """Unlike purejaxrl's DQN (which overwrites the seed), our seeds are independent:
     different networks, start states and models in one vmapped batch."""
-    state, stats, _ = batch
+    state, stats, _, _ = batch
     w = np.asarray(state.agent.params["params"]["Dense_0"]["kernel"])
     assert not np.allclose(w[0], w[1]) and not np.allclose(w[1], w[2])
     starts = np.asarray(state.real.data[:, 0, 0])  # first real observation of each run
@@ -102,16 +104,17 @@ def test_sharded_batch_equals_single_device(batch):
     to the tolerance of batched-kernel rounding."""
     mesh = batch_mesh(len(SEEDS))
     assert mesh.size == 3
-    state_1, stats_1, score_1 = batch
-    state_3, stats_3, score_3 = golden_batch(mesh)
+    state_1, stats_1, plans_1, score_1 = batch
+    state_3, stats_3, plans_3, score_3 = golden_batch(mesh)
     assert len(score_3.sharding.device_set) == 3
     # The golden file's tolerance: 1 run vs 3 runs per batched kernel round differently
     # (observed up to 1.7e-6 on parameters of size ~0.6 after this run).
     chex.assert_trees_all_close(state_3.agent.params, state_1.agent.params, atol=1e-5, rtol=1e-5)
     chex.assert_trees_all_close(state_3.model.params, state_1.model.params, atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(score_3, score_1, atol=1e-4)
-    for field in ["num_episodes", "model_epochs", "synthetic_updates", "real_updates", "step"]:
+    for field in ["num_episodes", "model_epochs", "real_updates", "step"]:
         np.testing.assert_array_equal(getattr(stats_3, field), getattr(stats_1, field))
+    chex.assert_trees_all_equal(plans_3, plans_1)
 
 
 if __name__ == "__main__":

@@ -17,32 +17,36 @@ from rlmeta.model import ModelConfig
 
 @pytest.mark.parametrize("k, want", [(0, 1), (1, 2), (2, 3), (27, 32), (32, 32), (16, 24)])
 def test_up(k, want):
-    assert int(apply_action(k, UP)) == want
+    assert int(apply_action(k, UP, 32)) == want
 
 
 @pytest.mark.parametrize("k, want", [(0, 0), (1, 0), (3, 1), (32, 16), (5, 2)])
 def test_down(k, want):
-    assert int(apply_action(k, DOWN)) == want
+    assert int(apply_action(k, DOWN, 32)) == want
 
 
 def test_noop_and_batched():
     ks = jnp.array([0, 1, 3, 27, 32])
-    np.testing.assert_array_equal(apply_action(ks, NOOP), ks)
-    np.testing.assert_array_equal(apply_action(ks, jnp.array([UP, DOWN, DOWN, UP, NOOP])),
+    np.testing.assert_array_equal(apply_action(ks, NOOP, 32), ks)
+    np.testing.assert_array_equal(apply_action(ks, jnp.array([UP, DOWN, DOWN, UP, NOOP]), 32),
                                   [1, 0, 1, 32, 32])
+    # UP stops at the cap it is given (a lowered cap: 16).
+    np.testing.assert_array_equal(apply_action(jnp.array([11, 16]), UP, 16), [16, 16])
 
 
 def _stats(step, j, ret_err, len_err):
     z = jnp.zeros(())
-    return PhaseStats(step=jnp.int32(step), rollout_length=z, num_episodes=z, mean_return=jnp.float32(j),
+    return PhaseStats(step=jnp.int32(step), num_episodes=z, mean_return=jnp.float32(j),
                       mean_length=z, return_error=jnp.float32(ret_err),
                       length_error=jnp.float32(len_err), eval_return=z, model_epochs=z,
-                      model_validation_loss=z, real_updates=z, synthetic_updates=z)
+                      model_validation_loss=z, real_updates=z, finite=jnp.bool_(True))
 
 
 def test_features_normalised():
-    f = features(_stats(30_000, -150.0, -20.0, 10.0), 16, 150_000, 200)
+    f = features(_stats(30_000, -150.0, -20.0, 10.0), 16, 150_000, 200, 32)
     np.testing.assert_allclose(f, [0.8, 0.5, -0.75, -0.1, 0.05], rtol=1e-6)
+    f = features(_stats(30_000, -150.0, -20.0, 10.0), 16, 150_000, 200, 64)  # another cap
+    np.testing.assert_allclose(f[1], 0.25)
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +91,11 @@ def test_meta_batch_bookkeeping(one_batch):
     # K follows the chosen actions from K = 0.
     k = np.zeros(3, int)
     for i in range(d):
-        k = np.asarray(apply_action(k, ep.actions[:, i]))
+        k = np.asarray(apply_action(k, ep.actions[:, i], 32))
         np.testing.assert_array_equal(ep.rollout_lengths[:, i], k)
-    # The K used by phase i + 1's planning is decision i's K.
-    np.testing.assert_array_equal(ep.stats.rollout_length[:, 1:], ep.rollout_lengths[:, :-1])
+    # Decision i's planning used decision i's K (a model exists after every phase).
+    np.testing.assert_array_equal(ep.plans.rollout_length, ep.rollout_lengths)
+    np.testing.assert_array_equal(ep.plans.synthetic_updates,
+                                  np.where(ep.rollout_lengths > 0, 200, 0))
     # 3 episodes crossed a multiple of 2: target copied.
     jax.tree.map(np.testing.assert_array_equal, new_meta.agent.target_params, new_meta.agent.params)

@@ -1,0 +1,112 @@
+"""A while-loop that, under `jax.vmap`, steps only the lanes still going.
+
+A plain ``vmap`` of `jax.lax.while_loop` runs one loop until the *slowest* lane stops and
+masks the stopped ones: a batch of B lanes pays for ``B * max(iterations)`` bodies. The
+model's early-stopped training is such a loop (runs keep 1 to 30 epochs), so
+`while_loop` here carries a batching rule (`jax.custom_batching.custom_vmap`) that, at
+each iteration, gathers the lanes still going, ``lanes`` at a time, runs the body on
+them and scatters the results back: the cost follows the lanes still going. While more
+than ``full_width_above`` of the batch is going, the body runs on the whole batch
+instead (stopped lanes masked, as the plain vmap does): wide batched kernels cost less
+per lane than narrow ones on large inputs (model training at D = 140k, B = 32: 0.24 vs
+0.35 s per run-epoch on 4 lanes; benchmarks/README.md).
+
+Per lane the result is the plain loop's, up to the rounding of batched kernels, which
+differs with the number of lanes sharing them. Under nested vmaps only the innermost
+uses the rule (the outer one batches the rule's wide-or-chunks `cond` into a select that
+runs both): nest batch axes into one instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from rlmeta import tree
+
+
+@dataclasses.dataclass(frozen=True)
+class CompactionConfig:
+    """How `while_loop` batches under `jax.vmap` (speed only: same per-lane arithmetic).
+
+    Attributes:
+      enabled: use the compacting rule; False is the plain vmap of `jax.lax.while_loop`.
+      lanes: lanes per chunk once the batch is compacted.
+      full_width_above: run the body on the whole batch while more than this fraction
+        of it is going (1.0: always compact; 0.0: never, i.e. the plain vmap's cost).
+    """
+
+    enabled: bool = True
+    lanes: int = 4
+    full_width_above: float = 0.75
+
+    def __post_init__(self):
+        if self.lanes < 1:
+            raise ValueError(f"compaction.lanes must be >= 1, got {self.lanes}")
+        if not 0.0 <= self.full_width_above <= 1.0:
+            raise ValueError(
+                f"compaction.full_width_above must be in [0, 1], got {self.full_width_above}")
+
+
+def while_loop(cond_fun: Callable[[Any], jax.Array], body_fun: Callable[[Any, Any], Any],
+               context: Any, init_val: Any, config: CompactionConfig = CompactionConfig()):
+    """``while cond_fun(carry): carry = body_fun(context, carry)`` for one lane.
+
+    ``context`` is the lane's read-only data (a pytree of arrays: what the body reads but
+    does not change, e.g. a replay buffer); ``init_val`` the loop state. Without vmap it
+    is `jax.lax.while_loop`. Under `jax.vmap` (with ``config.enabled``) each iteration
+    runs only on the lanes whose ``cond_fun`` still holds (see the module docstring).
+    Unbatched arguments are broadcast to the batch.
+    """
+
+    def loop(context, carry):
+        return jax.lax.while_loop(cond_fun, lambda c: body_fun(context, c), carry)
+
+    if not config.enabled:
+        return loop(context, init_val)
+
+    def batched_rule(axis_size: int, in_batched, context, carry):
+        context, carry = jax.tree.map(
+            lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
+            tuple(in_batched), (context, carry))
+        lanes = min(config.lanes, axis_size)
+        num_slots = -(-axis_size // lanes) * lanes
+        vmapped_body = jax.vmap(body_fun)
+        going = jax.vmap(cond_fun)
+
+        def step_going(carry, active):
+            # Lanes still going first (stable order); padding slots hold `axis_size`.
+            order = jnp.argsort(~active, stable=True).astype(jnp.int32)
+            order = jnp.concatenate(
+                [order, jnp.full((num_slots - axis_size,), axis_size, jnp.int32)])
+
+            def chunk(c, carry):
+                idx = jax.lax.dynamic_slice_in_dim(order, c * lanes, lanes)  # [lanes] lane ids
+                src = jnp.minimum(idx, axis_size - 1)
+                take = lambda t: jax.tree.map(lambda x: x[src], t)
+                new = vmapped_body(take(context), take(carry))
+                # Padding slots and stopped lanes write out of range: dropped.
+                dst = jnp.where(jnp.logical_and(idx < axis_size, active[src]), idx, axis_size)
+                return jax.tree.map(lambda x, y: x.at[dst].set(y, mode="drop"), carry, new)
+
+            num_chunks = (jnp.sum(active) + lanes - 1) // lanes
+            return jax.lax.fori_loop(0, num_chunks, chunk, carry)
+
+        def step_all(carry, active):
+            # The whole batch at once (plain-vmap style); stopped lanes keep their state.
+            return tree.select(active, vmapped_body(context, carry), carry)
+
+        def step(carry):
+            active = going(carry)
+            wide = jnp.sum(active) > config.full_width_above * axis_size
+            return jax.lax.cond(wide, step_all, step_going, carry, active)
+
+        carry = jax.lax.while_loop(lambda c: jnp.any(going(c)), step, carry)
+        return carry, jax.tree.map(lambda _: True, carry)
+
+    rule = jax.custom_batching.custom_vmap(loop)
+    rule.def_vmap(batched_rule)
+    return rule(context, init_val)
