@@ -536,6 +536,7 @@ def _run(config: StudyConfig, locks: list) -> int:
         print(f"error: {error}", file=sys.stderr)
         return code
     from experiments import study
+    from experiments.study import DivergedError
 
     try:
         if config.stage in ("all", "train") and "META" in config.approaches:
@@ -544,7 +545,8 @@ def _run(config: StudyConfig, locks: list) -> int:
             study.evaluate(config, out)
         if config.stage in ("all", "report") and config.process_id == 0:
             study.report(config, out)
-    except (CheckpointError, OSError) as e:  # untrusted checkpoint, no space left, ...
+    except (CheckpointError, DivergedError, OSError) as e:
+        # An untrusted checkpoint, a diverged run, no space left, ...
         print(f"error: {_error_text(e)}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
