@@ -44,11 +44,11 @@ class CompactionConfig:
     full_width_above: float = 0.75
 
     def __post_init__(self):
-        if self.lanes < 1:
-            raise ValueError(f"compaction.lanes must be >= 1, got {self.lanes}")
-        if not 0.0 <= self.full_width_above <= 1.0:
-            raise ValueError(
-                f"compaction.full_width_above must be in [0, 1], got {self.full_width_above}")
+        from rlmeta import config_checks as cc
+
+        cc.check_choice("compaction.enabled", self.enabled, (True, False))
+        cc.check_count("compaction.lanes", self.lanes)
+        cc.check_probability("compaction.full_width_above", self.full_width_above)
 
 
 def while_loop(cond_fun: Callable[[Any], jax.Array], body_fun: Callable[[Any, Any], Any],

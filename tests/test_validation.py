@@ -56,7 +56,7 @@ def _leaf_fields(obj, prefix=""):
 # The fields that are not numbers (choices, flags, names), by their last component;
 # a field of a new kind fails the walk below until it is listed here or walked.
 NOT_NUMERIC = {"env", "preset", "out", "stage", "approaches", "progress",
-               "coordinator_address", "allow_code_change", "loss"}
+               "coordinator_address", "allow_code_change", "loss", "enabled"}
 
 
 def _replace(obj, path, value):
@@ -90,6 +90,7 @@ SPECIFIC_BAD = {
     "dyna.model.learning_rate": [0.0], "dyna.model.batch_size": [0],
     "dyna.model.max_epochs": [0], "dyna.model.validation_chunk": [0],
     "dyna.model.delta_hidden": [(32, 0)],
+    "dyna.model.compaction.lanes": [0], "dyna.model.compaction.full_width_above": [1.5],
     "meta.dqn.learning_rate": [0.0], "meta.dqn.discount": [1.0001],
     "meta.epsilon_start": [1.5], "meta.epsilon_end": [7.0],
     "meta.epsilon_decay_episodes": [0], "meta.target_copy_episodes": [0],
@@ -106,7 +107,8 @@ def test_every_numeric_field_rejects_bad_values():
     assert {p.rsplit(".", 1)[-1] for p in others} == NOT_NUMERIC, others
     assert len(fields) >= 40
     assert set(SPECIFIC_BAD) <= set(fields), set(SPECIFIC_BAD) - set(fields)
-    for prefix in ("dyna.dqn.", "dyna.model.", "meta.dqn.", "meta.", "dyna."):
+    for prefix in ("dyna.dqn.", "dyna.model.", "dyna.model.compaction.", "meta.dqn.",
+                   "meta.", "dyna."):
         assert any(p.startswith(prefix) for p in fields), prefix
     uncovered = []
     for path, value in fields.items():
