@@ -66,11 +66,13 @@ def test_diverged_batch_stops_the_study_and_keeps_the_last_good_checkpoint(
         tmp_path, monkeypatch, capsys):
     out = str(tmp_path / "study")
     config = run.parse(["--env", "mountaincar", "--preset", "smoke", "--out", out,
-                        "--meta-episodes", "6", "--no-progress"])
+                        "--meta-episodes", "6", "--meta.replay-capacity", "18",
+                        "--no-progress"])
     trainer = _FakeTrainer(config.meta.batch_size, config.dyna.num_phases, diverge_at=1)
     monkeypatch.setattr(study, "_setup", lambda *a: (None, None, None, trainer, None))
     code = run.main(["--env", "mountaincar", "--preset", "smoke", "--out", out,
-                     "--meta-episodes", "6", "--no-progress", "--stage", "train"])
+                     "--meta-episodes", "6", "--meta.replay-capacity", "18", "--no-progress",
+                     "--stage", "train"])
     err = capsys.readouterr().err.strip()
     assert code == 3
     assert err == ("error: meta-training batch 2: run 1 diverged in phase 3 (a non-finite "
