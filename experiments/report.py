@@ -30,6 +30,100 @@ def mean_se(x) -> tuple[float, float]:
     return float(x.mean()), se
 
 
+# A run has failed when its final greedy score is the time-out score of every episode:
+# MountainCar's paper presets pay 0 on the time-out step (-199), Acrobot's -1 (-200).
+FAILED_AT_OR_BELOW = {"mountaincar": -199.0, "acrobot": -200.0}
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+
+
+def iqm(x, axis=-1):
+    """Interquartile mean: the mean of the middle 50% (scipy's 25% trimmed mean)."""
+    from scipy import stats
+
+    return stats.trim_mean(x, 0.25, axis=axis)
+
+
+def bootstrap_ci(x, statistic, confidence: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap CI of ``statistic`` over the runs ``x`` (one stratum: the runs of
+    one approach on one env are one task), `scipy.stats.bootstrap`, fixed seed."""
+    from scipy import stats
+
+    x = np.asarray(x, np.float64)
+    if len(x) < 2 or np.all(x == x[0]):
+        value = float(statistic(x))
+        return value, value
+    res = stats.bootstrap((x,), statistic, n_resamples=BOOTSTRAP_RESAMPLES,
+                          confidence_level=confidence, method="percentile",
+                          random_state=np.random.default_rng(BOOTSTRAP_SEED), vectorized=True)
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def analysis(env: str, results: dict, approaches) -> dict:
+    """Per approach: n, mean, SE, median, IQM and its 95% bootstrap CI, fraction of failed
+    runs, and the last learning-curve point (the greedy evaluation at the end of the last
+    phase, before the final planning) beside the final score. Then META minus each other
+    approach, paired over the common evaluation seeds (run i of every approach shares its
+    seed): mean difference, its SE and 95% bootstrap CI."""
+    out = {"per_approach": {}, "paired_vs_meta": {}}
+    for a in approaches:
+        score = np.asarray(results[a]["score"], np.float64)
+        m, se = mean_se(score)
+        low, high = bootstrap_ci(score, iqm)
+        record = {"n": int(len(score)), "mean": m, "se": se, "median": float(np.median(score)),
+                  "iqm": float(iqm(score)), "iqm_ci95": [low, high],
+                  "failed_fraction": float(np.mean(score <= FAILED_AT_OR_BELOW[env]))}
+        if "stats.eval_return" in results[a]:
+            curve = np.asarray(results[a]["stats.eval_return"], np.float64)[:, -1]
+            record["last_curve_point"], record["last_curve_point_se"] = mean_se(curve)
+        out["per_approach"][a] = record
+    if "META" in approaches:
+        meta = np.asarray(results["META"]["score"], np.float64)
+        for a in approaches:
+            if a == "META":
+                continue
+            other = np.asarray(results[a]["score"], np.float64)
+            n = min(len(meta), len(other))
+            diff = meta[:n] - other[:n]
+            m, se = mean_se(diff)
+            low, high = bootstrap_ci(diff, lambda x, axis=-1: np.mean(x, axis=axis))
+            out["paired_vs_meta"][a] = {"n": int(n), "mean": m, "se": se, "ci95": [low, high],
+                                        "exceeds_2se": bool(abs(m) > 2 * se)}
+    return out
+
+
+def analysis_markdown(env: str, stats: dict) -> str:
+    """The analysis as markdown: a per-approach table, the paired differences, a sentence."""
+    rows = ["| approach | n | mean ± SE | median | IQM [95% CI] | failed | last curve point "
+            "(before the final planning) |", "|---|---|---|---|---|---|---|"]
+    for a, r in stats["per_approach"].items():
+        last = (f"{r['last_curve_point']:.1f} ± {r['last_curve_point_se']:.1f}"
+                if "last_curve_point" in r else "-")
+        rows.append(f"| {a} | {r['n']} | {r['mean']:.1f} ± {r['se']:.1f} | {r['median']:.1f} | "
+                    f"{r['iqm']:.1f} [{r['iqm_ci95'][0]:.1f}, {r['iqm_ci95'][1]:.1f}] | "
+                    f"{100 * r['failed_fraction']:.0f}% | {last} |")
+    text = "\n".join(rows) + "\n"
+    paired = stats["paired_vs_meta"]
+    if paired:
+        text += ("\nMETA minus each approach, paired over the common evaluation seeds "
+                 "(mean ± SE [95% bootstrap CI]):\n\n| vs | n | META - it |\n|---|---|---|\n")
+        for a, r in paired.items():
+            text += (f"| {a} | {r['n']} | {r['mean']:+.1f} ± {r['se']:.1f} "
+                     f"[{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}] |\n")
+        better = [a for a, r in paired.items() if r["exceeds_2se"] and r["mean"] > 0]
+        worse = [a for a, r in paired.items() if r["exceeds_2se"] and r["mean"] < 0]
+        within = [a for a in paired if a not in better + worse]
+        parts = []
+        if better:
+            parts.append(f"higher than {', '.join(better)} by more than two SEs")
+        if worse:
+            parts.append(f"lower than {', '.join(worse)} by more than two SEs")
+        if within:
+            parts.append(f"within two SEs of {', '.join(within)}")
+        text += f"\nMETA on {env}: " + "; ".join(parts) + ".\n"
+    return text
+
+
 def table_markdown(env: str, results: dict, approaches) -> str:
     """A markdown table in the layout of the paper's Table 1, ours above the paper's."""
     cols = [a for a in approaches if a in results]
@@ -112,8 +206,9 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     approaches = [a for a in config.approaches if a in results]
     table = table_markdown(config.env, results, approaches)
     summary = {a: dict(zip(("mean", "se"), mean_se(results[a]["score"]))) for a in approaches}
+    stats = analysis(config.env, results, approaches)
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
-        "env": config.env, "preset": config.preset, "summary": summary,
+        "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
         "paper": PAPER_TABLE[config.env],
         "runs": {a: _jsonable(results[a]) for a in approaches},
         "meta_training": _jsonable(train_records) if train_records else None,
@@ -144,7 +239,7 @@ def write_all(config, out: str, results: dict, train_records) -> None:
           f"`paper-test` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "
           f"{d.total_steps} real steps, {config.meta_episodes} meta-training episodes. The "
           f"paper's row is its full protocol (N = 150k / 120k steps, 2000 "
-          f"meta-episodes).\n\n{table}\n"
+          f"meta-episodes).\n\n{table}\n## Analysis\n\n{analysis_markdown(config.env, stats)}\n"
           + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
     atomic_write_text(os.path.join(out, "results.md"), md)
     print(table)

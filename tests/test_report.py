@@ -1,0 +1,50 @@
+"""The report's statistics against hand-computed cases (`experiments.report`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import report
+
+
+def _results(scores: dict) -> dict:
+    return {a: {"score": np.asarray(s, np.float64),
+                "stats.eval_return": np.stack([np.asarray(s) - 10.0, np.asarray(s)], 1)}
+            for a, s in scores.items()}
+
+
+def test_iqm_failures_curve_point_and_paired_differences():
+    rng = np.random.default_rng(0)
+    base = rng.normal(-150.0, 20.0, 40)
+    base[:4] = -200.0  # four failed Acrobot runs
+    scores = {"K=0": base, "K=16": base + 1.0 + rng.normal(0, 3.0, 40), "META": base + 10.0}
+    stats = report.analysis("acrobot", _results(scores), ["K=0", "K=16", "META"])
+    k0 = stats["per_approach"]["K=0"]
+    assert k0["n"] == 40 and k0["failed_fraction"] == 0.1
+    ordered = np.sort(base)
+    np.testing.assert_allclose(k0["iqm"], ordered[10:30].mean())  # middle half of 40
+    np.testing.assert_allclose(k0["median"], np.median(base))
+    assert k0["iqm_ci95"][0] < k0["iqm"] < k0["iqm_ci95"][1]
+    np.testing.assert_allclose(k0["last_curve_point"], base.mean())  # the curve's last point
+    # META = K=0 + 10 exactly: paired difference 10 with SE 0; vs K=16 about 9 +- 0.5.
+    vs_k0 = stats["paired_vs_meta"]["K=0"]
+    np.testing.assert_allclose([vs_k0["mean"], vs_k0["se"]], [10.0, 0.0], atol=1e-9)
+    assert vs_k0["exceeds_2se"] and vs_k0["ci95"] == [10.0, 10.0]
+    vs_k16 = stats["paired_vs_meta"]["K=16"]
+    diff = scores["META"] - scores["K=16"]
+    np.testing.assert_allclose(vs_k16["se"], diff.std(ddof=1) / np.sqrt(40))
+    assert vs_k16["ci95"][0] < vs_k16["mean"] < vs_k16["ci95"][1] and vs_k16["exceeds_2se"]
+    text = report.analysis_markdown("acrobot", stats)
+    assert "META on acrobot: higher than K=0, K=16 by more than two SEs." in text
+    # Bootstrap CIs are reproducible (fixed seed).
+    assert report.analysis("acrobot", _results(scores), ["K=0", "K=16", "META"]) == stats
+
+
+def test_mountaincar_failure_threshold_and_within_two_se():
+    scores = {"K=0": [-199.0, -199.0, -150.0, -160.0], "META": [-199.0, -190.0, -140.0, -171.0]}
+    stats = report.analysis("mountaincar", _results(scores), ["K=0", "META"])
+    assert stats["per_approach"]["K=0"]["failed_fraction"] == 0.5
+    assert stats["per_approach"]["META"]["failed_fraction"] == 0.25
+    assert not stats["paired_vs_meta"]["K=0"]["exceeds_2se"]  # +2.5 +- 4.3
+    assert "META on mountaincar: within two SEs of K=0." in report.analysis_markdown(
+        "mountaincar", stats)
