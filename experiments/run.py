@@ -41,6 +41,7 @@ from rlmeta.parallel import host_device_flag  # noqa: E402
 host_device_flag()
 
 # The config classes are needed for --help and validation; nothing is compiled for them.
+from rlmeta import config_checks as cc  # noqa: E402
 from rlmeta.dqn import DQNConfig  # noqa: E402
 from rlmeta.dyna import DynaConfig  # noqa: E402
 from rlmeta.meta import MetaConfig  # noqa: E402
@@ -86,8 +87,6 @@ class StudyConfig:
     change is recorded in its config.json (docs/studies.md)."""
 
     def __post_init__(self):
-        from rlmeta import config_checks as cc
-
         for name in ("meta_episodes", "eval_runs", "eval_batch_size", "num_processes"):
             cc.check_count(name, getattr(self, name))
         cc.check_count("process_id", self.process_id, 0)
@@ -151,8 +150,6 @@ def validate(config: StudyConfig) -> None:
     range is checked by its dataclass's ``__post_init__``). `StudyConfig.__post_init__`
     calls it, so no invalid StudyConfig can be built.
     """
-    from rlmeta import config_checks as cc
-
     # A learning rate of 0 is a valid DQNConfig (a frozen network) but learns nothing.
     cc.check_positive("dyna.dqn.learning_rate", config.dyna.dqn.learning_rate)
     cc.check_positive("meta.dqn.learning_rate", config.meta.dqn.learning_rate)

@@ -25,6 +25,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from rlmeta import config_checks as cc
 from rlmeta import tree
 
 
@@ -44,8 +45,6 @@ class CompactionConfig:
     full_width_above: float = 0.75
 
     def __post_init__(self):
-        from rlmeta import config_checks as cc
-
         cc.check_choice("compaction.enabled", self.enabled, (True, False))
         cc.check_count("compaction.lanes", self.lanes)
         cc.check_probability("compaction.full_width_above", self.full_width_above)

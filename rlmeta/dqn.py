@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from rlmeta import config_checks as cc
 from rlmeta import tree
 from rlmeta.buffer import Transition
 from rlmeta.networks import MLP
@@ -42,8 +43,6 @@ class DQNConfig:
     loss: str = "huber"
 
     def __post_init__(self):
-        from rlmeta import config_checks as cc
-
         # learning_rate 0 is allowed here (a frozen network: tests use one); a study
         # refuses it (experiments.run.validate).
         cc.check_sizes("dqn.hidden_sizes", self.hidden_sizes)

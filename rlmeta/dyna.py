@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import config_checks as cc
 from rlmeta import episodes
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
@@ -88,8 +89,6 @@ class DynaConfig:
     final_eval_episodes: int = 100
 
     def __post_init__(self):
-        from rlmeta import config_checks as cc
-
         cc.check_count("dyna.total_steps", self.total_steps)
         cc.check_count("dyna.phase_steps", self.phase_steps)
         if self.total_steps % self.phase_steps:

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import config_checks as cc
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
@@ -90,8 +91,6 @@ class MetaConfig:
     replay_capacity: int = 2000 * 15
 
     def __post_init__(self):
-        from rlmeta import config_checks as cc
-
         # replay_capacity against the study's budget: experiments.run.validate.
         cc.check_count("meta.updates_per_transition", self.updates_per_transition, 0)
         cc.check_count("meta.target_copy_episodes", self.target_copy_episodes)

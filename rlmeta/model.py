@@ -39,6 +39,7 @@ from flax import struct
 
 from rlmeta import buffer as replay
 from rlmeta import compaction
+from rlmeta import config_checks as cc
 from rlmeta import tree
 from rlmeta.buffer import Transition
 from rlmeta.compaction import CompactionConfig
@@ -107,8 +108,6 @@ class ModelConfig:
     compaction: CompactionConfig = CompactionConfig()
 
     def __post_init__(self):
-        from rlmeta import config_checks as cc
-
         for name in ("delta_hidden", "terminal_hidden", "reward_hidden"):
             cc.check_sizes(f"model.{name}", getattr(self, name))
         cc.check_positive("model.learning_rate", self.learning_rate)
