@@ -8,6 +8,11 @@ episodes) beside the paper's Table 1, and writes every run's score and phase sta
 
 Each (env, K) batch is one `vmap`ped, `jit`ted computation with K unbatched, advanced
 phase by phase so progress is visible; results go to ``--out`` as JSON.
+
+Two result files of the same seeds at two revisions (a paired check that a change left
+the algorithm's results alone) are compared with
+
+    python -m experiments.learning_check --compare before.json after.json
 """
 
 from __future__ import annotations
@@ -61,6 +66,28 @@ def run_batch(env_name: str, k: int, seeds: int, seed0: int, preset: str, overri
                 steps_per_s=seeds * config.total_steps / wall)
 
 
+def compare(before_path: str, after_path: str) -> str:
+    """A markdown table of two result files' (env, K) batches: mean +- SE of each, the
+    difference of the means and its SE (independent: the revisions' runs share seeds but
+    not random streams), and whether it is within two SEs."""
+    with open(before_path) as f:
+        before = json.load(f)
+    with open(after_path) as f:
+        after = json.load(f)
+    rows = ["| env / K | n | before | after | after - before | within 2 SE |",
+            "|---|---|---|---|---|---|"]
+    for tag in before["runs"]:
+        if tag not in after["runs"]:
+            continue
+        a, b = np.array(before["runs"][tag]["scores"]), np.array(after["runs"][tag]["scores"])
+        se = lambda x: x.std(ddof=1) / math.sqrt(len(x))
+        diff, diff_se = b.mean() - a.mean(), math.hypot(se(a), se(b))
+        rows.append(f"| {tag} | {len(a)} / {len(b)} | {a.mean():.1f} ± {se(a):.1f} | "
+                    f"{b.mean():.1f} ± {se(b):.1f} | {diff:+.1f} ± {diff_se:.1f} | "
+                    f"{'yes' if abs(diff) <= 2 * diff_se else 'no'} |")
+    return "\n".join(rows)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", nargs="+", default=["mountaincar", "acrobot"])
@@ -70,7 +97,12 @@ def main():
     parser.add_argument("--preset", default="paper-test")
     parser.add_argument("--total-steps", type=int, default=None, help="override N (testing)")
     parser.add_argument("--out", default="experiments/results/learning_check.json")
+    parser.add_argument("--compare", nargs=2, metavar=("BEFORE", "AFTER"),
+                        help="compare two result files (a markdown table) and exit")
     args = parser.parse_args()
+    if args.compare:
+        print(compare(*args.compare))
+        return
     overrides = {} if args.total_steps is None else {"total_steps": args.total_steps}
     results = {"jax": jax.__version__, "seeds": args.seeds, "preset": args.preset, "runs": {}}
     if os.path.exists(args.out):

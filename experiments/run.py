@@ -410,7 +410,8 @@ def check_code(config: StudyConfig, out: str, record: dict) -> bool:
         raise ValueError(
             f"{out} was computed by other code ({_short(changed)}) and {pending} is still "
             "to compute: resuming would mix two programs' results; run it with the code "
-            "that started it, or pass --allow-code-change (recorded in its config.json)")
+            "that started it (docs/studies.md), start a fresh study with another --out, or "
+            "pass --allow-code-change (recorded in its config.json)")
     record.setdefault("code_changes", []).append({
         "batch": pending, "fingerprint": now["sha256"], "changed": changed,
         "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
