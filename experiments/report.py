@@ -124,6 +124,37 @@ def analysis_markdown(env: str, stats: dict) -> str:
     return text
 
 
+def comparison(before: dict, after: dict, approaches) -> dict:
+    """Per approach scored in both studies' evaluations (``{approach: {"score": [...]}}``):
+    n, mean and SE of each, the difference after - before, its SE and whether it is
+    within two SEs. The SEs are those of independent samples: two revisions of the code
+    share evaluation seeds, but a changed key order gives the runs other random streams."""
+    rows = {}
+    for a in approaches:
+        if a not in before or a not in after:
+            continue
+        (m0, se0), (m1, se1) = mean_se(before[a]["score"]), mean_se(after[a]["score"])
+        diff, diff_se = m1 - m0, math.hypot(se0, se1)
+        rows[a] = {"n": [len(np.asarray(before[a]["score"])), len(np.asarray(after[a]["score"]))],
+                   "before": [m0, se0], "after": [m1, se1], "difference": [diff, diff_se],
+                   "within_2se": bool(abs(diff) <= 2 * diff_se)}
+    return rows
+
+
+def comparison_markdown(rows: dict, before_name: str, after_name: str) -> str:
+    """`comparison` as a markdown table (before = ``before_name``, after = ``after_name``)."""
+    text = (f"Final scores of `{after_name}` (after) against `{before_name}` (before), mean "
+            "± SE; the difference's SE treats the two as independent samples.\n\n"
+            "| approach | n | before | after | after - before | within 2 SE |\n"
+            "|---|---|---|---|---|---|\n")
+    for a, r in rows.items():
+        text += (f"| {a} | {r['n'][0]} / {r['n'][1]} | {r['before'][0]:.1f} ± "
+                 f"{r['before'][1]:.1f} | {r['after'][0]:.1f} ± {r['after'][1]:.1f} | "
+                 f"{r['difference'][0]:+.1f} ± {r['difference'][1]:.1f} | "
+                 f"{'yes' if r['within_2se'] else 'no'} |\n")
+    return text
+
+
 def table_markdown(env: str, results: dict, approaches) -> str:
     """A markdown table in the layout of the paper's Table 1, ours above the paper's."""
     cols = [a for a in approaches if a in results]

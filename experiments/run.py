@@ -82,6 +82,10 @@ class StudyConfig:
     """The inner Dyna-DQN run."""
     meta: MetaConfig = MetaConfig()
     """The metareasoner."""
+    compare_to: str | None = None
+    """After the report, compare this study's final scores with another study's (its
+    results directory), approach by approach: comparison.md / .json here. E.g. the same
+    evaluation at two revisions of the code (docs/studies.md)."""
     allow_code_change: bool = False
     """Resume a study although rlmeta/, experiments/ or jax changed since it started; the
     change is recorded in its config.json (docs/studies.md)."""
@@ -96,7 +100,7 @@ class StudyConfig:
 
 # Fields that do not change results: a resumed command may differ in these.
 _NOT_IDENTITY = ("out", "stage", "progress", "coordinator_address", "num_processes",
-                 "process_id", "allow_code_change")
+                 "process_id", "allow_code_change", "compare_to")
 # Evaluation keys use seed + study.EVAL_SEED_OFFSET (1_000_003), and jax.random.PRNGKey
 # keeps 32 bits of a seed: larger seeds would repeat smaller ones.
 MAX_SEED = 2**32 - 1 - 1_000_003
@@ -466,6 +470,18 @@ def prepare_output(config: StudyConfig) -> str:
     return out
 
 
+def check_comparison(other: str, out: str) -> None:
+    """ValueError (one line) unless ``other`` (``--compare-to``) is another directory
+    holding a study's evaluation results."""
+    from experiments.study import EVAL_CKPT
+
+    if os.path.realpath(other) == os.path.realpath(out):
+        raise ValueError(f"--compare-to {other} is this study's own directory")
+    if not os.path.exists(os.path.join(other, EVAL_CKPT)):
+        raise ValueError(f"--compare-to {other}: no evaluation results there "
+                         f"({EVAL_CKPT}); run its --stage evaluate first")
+
+
 def _error_text(e: BaseException) -> str:
     """One line for an error (an OSError's strerror already names its file)."""
     text = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
@@ -518,6 +534,8 @@ def _run(config: StudyConfig, locks: list) -> int:
         if config.process_id == 0:
             locks.append(_take_lock(config))
             out = prepare_output(config)
+            if config.compare_to and config.stage in ("all", "report"):
+                check_comparison(config.compare_to, out)
         else:
             out = output_dir(config)
     except ValueError as e:

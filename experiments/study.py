@@ -13,6 +13,7 @@ that every process resumes from the same checkpoint.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 
@@ -193,3 +194,12 @@ def report(config, out):
     if os.path.exists(os.path.join(out, TRAIN_CKPT)):
         train_records = dict(checkpoint.load(os.path.join(out, TRAIN_CKPT))["records"])
     reporting.write_all(config, out, results, train_records)
+    if config.compare_to:
+        other_path = os.path.join(config.compare_to, EVAL_CKPT)
+        other = dict(checkpoint.load(other_path)["results"])
+        rows = reporting.comparison(other, results, config.approaches)
+        text = reporting.comparison_markdown(rows, config.compare_to, out)
+        checkpoint.atomic_write_text(os.path.join(out, "comparison.md"), text)
+        checkpoint.atomic_write_text(os.path.join(out, "comparison.json"), json.dumps(
+            {"before": config.compare_to, "after": out, "approaches": rows}, indent=2))
+        print(text, end="")

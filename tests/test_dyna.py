@@ -87,12 +87,13 @@ def batched_runs(mountaincar):
 
     keys = jax.random.split(jax.random.PRNGKey(42), 4)
     ks = jnp.array([0, 1, 16, 32])
-    out = jax.jit(jax.vmap(run))(keys, ks)
-    return dyna, run, keys, ks, out, traces
+    batched = jax.jit(jax.vmap(run))
+    out = batched(keys, ks)
+    return dyna, run, keys, ks, out, traces, batched
 
 
 def test_mixed_k_batch_compiles_once_and_counts_updates(batched_runs):
-    dyna, _, _, ks, (state, stats, plans, score), traces = batched_runs
+    dyna, _, _, ks, (state, stats, plans, score), traces, _ = batched_runs
     assert len(traces) == 1
     p = dyna.config.phase_steps
     synthetic = np.asarray(plans.synthetic_updates)  # [run, decision]
@@ -108,9 +109,9 @@ def test_mixed_k_batch_compiles_once_and_counts_updates(batched_runs):
     assert np.all(np.isfinite(np.asarray(score)))
 
 
-def test_vmap_invariance_and_determinism(batched_runs):
-    """Run i of the batch equals the same seed run alone; the same seed twice is equal."""
-    _, run, keys, ks, (state, stats, _, score), _ = batched_runs
+def test_vmap_invariance(batched_runs):
+    """Run i of the batch equals the same seed run alone."""
+    _, run, keys, ks, (state, stats, _, score), _, _ = batched_runs
     solo = jax.jit(run)
     for i in [0, 2]:
         s_alone, st_alone, _, sc_alone = solo(keys[i], ks[i])
@@ -118,8 +119,15 @@ def test_vmap_invariance_and_determinism(batched_runs):
         chex.assert_trees_all_close(batched_i, s_alone.agent.params, atol=1e-6, rtol=1e-6)
         np.testing.assert_allclose(score[i], sc_alone, atol=1e-4)
         np.testing.assert_array_equal(stats.num_episodes[i], st_alone.num_episodes)
-    again = solo(keys[2], ks[2])
-    chex.assert_trees_all_equal(again[0].agent.params, solo(keys[2], ks[2])[0].agent.params)
+
+
+def test_a_run_does_not_depend_on_its_place_in_the_batch(batched_runs):
+    """The batch reversed gives every run's results reversed, bit for bit: a run's
+    numbers depend on its seed and K only, not on which lanes it shares a batch (and
+    model training's lane compaction) with."""
+    _, _, keys, ks, out, _, batched = batched_runs
+    reversed_out = batched(keys[::-1], ks[::-1])
+    chex.assert_trees_all_equal(reversed_out, jax.tree.map(lambda x: x[::-1], out))
 
 
 # test_different_seeds_are_different_runs lives in test_golden.py (it reuses that batch).
@@ -165,14 +173,55 @@ def test_small_end_to_end_acrobot_and_divergence_flag():
     assert run._cache_size() == 1
 
 
-def test_evaluate_is_greedy_and_deterministic(mountaincar):
+def _hand_rolled_return(env, params, q_values, agent_params, key, choose):
+    """One episode stepped in Python, the action picked by ``choose`` over the Q-values
+    (numpy), as `dyna.evaluate` documents: reset and every step with the episode's key."""
+    step, q = jax.jit(env.step), jax.jit(q_values)
+    obs, env_state = env.reset(key, params)
+    total = 0.0
+    for _ in range(params.max_steps_in_episode):
+        action = int(choose(np.asarray(q(agent_params, obs))))
+        obs, env_state, reward, terminated, truncated, _ = step(key, env_state, action, params)
+        total += float(reward)
+        if terminated or truncated:
+            break
+    return total
+
+
+def _pump_energy_q_network(agent_params):
+    """Q-net weights (the paper's [64, 32] ReLU net) whose greedy action pushes the car
+    the way it moves: Q(right) = relu(v), Q(left) = relu(-v), Q(noop) = 0. This policy
+    reaches MountainCar's goal in about 100-120 steps, so returns depend on the actions."""
+    params = jax.tree.map(jnp.zeros_like, agent_params)
+    layers = params["params"]
+    w0 = layers["Dense_0"]["kernel"].at[1, 0].set(100.0).at[1, 1].set(-100.0)
+    w1 = layers["Dense_1"]["kernel"].at[0, 0].set(1.0).at[1, 1].set(1.0)
+    w2 = layers["Dense_2"]["kernel"].at[0, 2].set(1.0).at[1, 0].set(1.0)
+    return {"params": {"Dense_0": {**layers["Dense_0"], "kernel": w0},
+                       "Dense_1": {**layers["Dense_1"], "kernel": w1},
+                       "Dense_2": {**layers["Dense_2"], "kernel": w2}}}
+
+
+def test_evaluate_is_the_greedy_policy(mountaincar):
+    """`evaluate` equals greedy episodes stepped by hand, with a Q-net whose greedy policy
+    reaches the goal (so the return depends on the actions); the anti-greedy policy
+    scores differently, so a non-greedy `evaluate` would fail this test."""
     env, params = mountaincar
     dyna = make_dyna(env, tiny_config())
-    state = dyna.init(jax.random.PRNGKey(0), params)
-    a = dyna.evaluate(state, jax.random.PRNGKey(1), 5)
-    b = dyna.evaluate(state, jax.random.PRNGKey(1), 5)
-    assert float(a) == float(b)
-    assert -199.0 <= float(a) <= 0.0
+    state = dyna.init(jax.random.PRNGKey(3), params)
+    agent = _pump_energy_q_network(state.agent.params)
+    state = state.replace(agent=state.agent.replace(params=agent))
+    key, episodes = jax.random.PRNGKey(1), 4
+    evaluate = jax.jit(dyna.evaluate, static_argnums=2)
+    got = float(evaluate(state, key, episodes))
+    keys = jax.random.split(key, episodes)
+    greedy = [_hand_rolled_return(env, params, dyna.dqn.q_values, agent, k, np.argmax)
+              for k in keys]
+    anti = [_hand_rolled_return(env, params, dyna.dqn.q_values, agent, k, np.argmin)
+            for k in keys]
+    assert max(greedy) > -150 and greedy != anti  # the policies are told apart
+    np.testing.assert_allclose(got, np.mean(greedy), rtol=1e-6)
+    assert got == float(evaluate(state, key, episodes))
 
 
 def test_unbatched_k_keeps_planning_a_real_branch(mountaincar):

@@ -12,11 +12,39 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rlmeta.parallel import batch_mesh, shard_runs
+from rlmeta.parallel import batch_mesh, host_device_flag, shard_runs
 
 
-def test_four_devices_available():
-    assert len(jax.devices()) == 4  # set by tests/conftest.py
+def test_shard_runs_splits_the_batch_over_the_devices():
+    """A batch of 8 runs over the 4 test devices (tests/conftest.py): each device holds
+    its own 2 runs, and every run equals the same run under a plain vmap."""
+    from distributed_worker import run_one
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    mesh = batch_mesh(8)
+    x, steps = jax.jit(shard_runs(run_one, (0, None), mesh))(keys, 0.5)
+    x_plain, steps_plain = jax.jit(jax.vmap(run_one, in_axes=(0, None)))(keys, 0.5)
+    assert len(set(np.asarray(steps_plain).tolist())) > 1  # the runs' loops differ
+    assert x.sharding.device_set == set(jax.devices()) and len(jax.devices()) == 4
+    for shard in x.addressable_shards:
+        assert shard.data.shape == (2, 3)
+        np.testing.assert_allclose(np.asarray(shard.data), np.asarray(x_plain)[shard.index],
+                                   rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(steps), np.asarray(steps_plain))
+
+
+def test_host_device_flag(monkeypatch):
+    """One CPU device per core unless XLA_FLAGS already sets a count (then untouched)."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_thunk_runtime=true")
+    monkeypatch.setattr(os, "cpu_count", lambda: 6)
+    host_device_flag()
+    assert os.environ["XLA_FLAGS"] == ("--xla_cpu_use_thunk_runtime=true "
+                                       "--xla_force_host_platform_device_count=6")
+    host_device_flag(3)  # already set: left alone
+    assert os.environ["XLA_FLAGS"].endswith("device_count=6")
+    monkeypatch.delenv("XLA_FLAGS")
+    host_device_flag(3)
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
 
 
 def test_batch_mesh_divides():

@@ -48,3 +48,24 @@ def test_mountaincar_failure_threshold_and_within_two_se():
     assert not stats["paired_vs_meta"]["K=0"]["exceeds_2se"]  # +2.5 +- 4.3
     assert "META on mountaincar: within two SEs of K=0." in report.analysis_markdown(
         "mountaincar", stats)
+
+
+def test_comparison_of_two_studies():
+    """after - before per approach with independent SEs; approaches in one study only
+    are left out."""
+    before = {"K=0": {"score": np.array([-200.0, -100.0])},
+              "K=16": {"score": np.array([-150.0, -150.0, -150.0])}}
+    after = {"K=0": {"score": np.array([-100.0, -100.0])}, "META": {"score": np.zeros(2)},
+             "K=16": {"score": np.array([-140.0, -160.0, -150.0])}}
+    rows = report.comparison(before, after, ["K=0", "K=16", "META"])
+    assert list(rows) == ["K=0", "K=16"]
+    k0 = rows["K=0"]  # before: mean -150, SE 50 (std 70.7 / sqrt 2); after: -100, SE 0
+    assert k0["n"] == [2, 2] and k0["before"] == [-150.0, 50.0] and k0["after"] == [-100.0, 0.0]
+    assert k0["difference"] == [50.0, 50.0] and k0["within_2se"]
+    k16 = rows["K=16"]  # +0 +- SE(after) = 10 / sqrt(3)
+    np.testing.assert_allclose(k16["difference"], [0.0, 10.0 / np.sqrt(3)])
+    rows["K=16"]["difference"] = [25.0, 10.0]
+    rows["K=16"]["within_2se"] = False
+    text = report.comparison_markdown(rows, "runs/a", "runs/b")
+    assert "| K=0 | 2 / 2 | -150.0 ± 50.0 | -100.0 ± 0.0 | +50.0 ± 50.0 | yes |" in text
+    assert "| K=16 | 3 / 3 | -150.0 ± 0.0 | -150.0 ± 5.8 | +25.0 ± 10.0 | no |" in text

@@ -208,6 +208,36 @@ def _finish(out, config):
                                  for a in config.approaches}})
 
 
+def test_compare_to_refused_before_any_stage(tmp_path, capsys, stages):
+    """--compare-to its own directory, or one without evaluation results: exit 2."""
+    out = str(tmp_path / "out")
+    for other in (out, str(tmp_path / "none")):
+        assert run.main([*SMOKE, "--out", out, "--stage", "report", "--compare-to", other]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --compare-to") and err.count("\n") == 1, err
+    assert stages == []
+
+
+def test_compare_to_writes_the_comparison(tmp_path, capsys, monkeypatch):
+    """The report stage of a finished study with --compare-to writes comparison.md and
+    comparison.json (the table itself: tests/test_report.py)."""
+    from experiments import report
+
+    monkeypatch.setattr(report, "write_all", lambda *args: None)  # the rest of the report
+    before, after = str(tmp_path / "before"), str(tmp_path / "after")
+    config = run.parse(SMOKE)
+    os.makedirs(before)
+    _finish(before, config)
+    assert run.main([*SMOKE, "--out", after, "--stage", "report"]) == 3  # nothing scored yet
+    _finish(after, config)
+    capsys.readouterr()
+    assert run.main([*SMOKE, "--out", after, "--stage", "report", "--compare-to", before]) == 0
+    assert "| K=0 | 2 / 2 | 0.0 ± 0.0 | 0.0 ± 0.0 | +0.0 ± 0.0 | yes |" in capsys.readouterr().out
+    recorded = json.load(open(os.path.join(after, "comparison.json")))
+    assert recorded["before"] == before and set(recorded["approaches"]) == set(config.approaches)
+    assert "after - before" in open(os.path.join(after, "comparison.md")).read()
+
+
 # ---------------------------------------------------------------- output path, no space
 
 
