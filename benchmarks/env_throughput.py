@@ -18,42 +18,29 @@ rounds so that machine noise hits ours and gymnax alike.
 
 Usage::
 
-    python benchmarks/env_throughput.py [--out PATH] [--steps T] [--repeats R]
-        [--batch-sizes 1 64 1024] [--target-s S]
+    python -m benchmarks.env_throughput                    # ~2 min on 2 cores
+    python -m benchmarks.env_throughput --batch-sizes 1 64 --repeats 3 --presets gymnasium
 
 Without ``--steps``, ``T`` is chosen per configuration so a timed call takes about
 ``--target-s`` seconds (a default guess, re-chosen once after the warm-up call if it was
-far off).
+far off). Writes ``benchmarks/results/env_throughput.json`` (``--out``): one record
+per configuration (every repeat's time, best and median, compile time, checksum) and the
+ratio of our ``gymnasium`` preset to gymnax.
 """
 
 from __future__ import annotations
 
-import argparse
-import datetime
-import importlib.metadata
-import json
 import math
-import os
-import platform
-import statistics
-import sys
-import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
+import gymnax
 import jax
 import jax.numpy as jnp
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # run as a script from a checkout without installing
-    sys.path.insert(0, str(REPO))
+from benchmarks import harness
+from rlmeta.envs import make
 
-import gymnax  # noqa: E402
-
-from rlmeta.envs import make  # noqa: E402
-
-DEFAULT_OUT = REPO / "benchmarks" / "results" / "env_throughput.json"
 GYMNAX_IDS = {"mountaincar": "MountainCar-v0", "acrobot": "Acrobot-v1"}
 ENVS = ("mountaincar", "acrobot")
 OUR_PRESETS = ("gymnasium", "paper-train", "paper-test")
@@ -139,17 +126,12 @@ def make_configs(batch_sizes, presets) -> list[Config]:
 
 def compile_config(cfg: Config, steps: int, key) -> None:
     fn = build_rollout(cfg.step, cfg.reset, cfg.num_actions, cfg.batch_size, steps)
-    t0 = time.perf_counter()
-    cfg.compiled = fn.lower(key, cfg.params).compile()
-    cfg.compile_s = time.perf_counter() - t0
+    cfg.compile_s, cfg.compiled = harness.compile_timed(fn, key, cfg.params)
     cfg.steps = steps
 
 
 def timed_call(cfg: Config, key) -> float:
-    t0 = time.perf_counter()
-    checksum, state = cfg.compiled(key, cfg.params)
-    jax.block_until_ready((checksum, state))
-    dt = time.perf_counter() - t0
+    dt, (checksum, _) = harness.timed(cfg.compiled, key, cfg.params)
     cfg.checksum = float(checksum)
     return dt
 
@@ -179,29 +161,22 @@ def run_group(group: list[Config], args, key) -> None:
             cfg.run_times.append(timed_call(cfg, key))
 
 
-def fmt_rate(x: float) -> str:
-    return f"{x / 1e6:8.2f}M" if x >= 1e6 else f"{x / 1e3:8.1f}k"
-
-
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap = harness.parser(__doc__, "env_throughput", repeats=5)
     ap.add_argument("--steps", type=int, default=None,
                     help="scan length T for every config (default: auto, ~--target-s per run)")
-    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64, 1024])
     ap.add_argument("--target-s", type=float, default=0.3,
                     help="target seconds per timed run when --steps is not given")
     ap.add_argument("--presets", nargs="+", default=list(OUR_PRESETS),
                     choices=list(OUR_PRESETS), help="our presets to run")
     args = ap.parse_args(argv)
+    harness.require_positive(ap, args, "repeats", "batch_sizes")
 
-    device = jax.devices()[0]
-    print(f"jax {jax.__version__} on {device.platform} ({device.device_kind}), "
-          f"{os.cpu_count()} CPUs; repeats={args.repeats}", flush=True)
+    print(f"{harness.describe()}; repeats={args.repeats}", flush=True)
     key = jax.random.key(0)
     configs = make_configs(args.batch_sizes, args.presets)
-    t_start = time.perf_counter()
+    t_start = harness.now()
     for name in ENVS:
         for batch_size in args.batch_sizes:
             group = [c for c in configs if c.env == name and c.batch_size == batch_size]
@@ -210,12 +185,12 @@ def main(argv=None) -> dict:
                 best = min(c.run_times)
                 print(f"  {c.impl:7s} {c.env:12s} {c.preset:12s} B={c.batch_size:<5d} "
                       f"T={c.steps:<8d} compile {c.compile_s:5.2f}s  run {best:6.3f}s  "
-                      f"{fmt_rate(c.batch_size * c.steps / best)} steps/s", flush=True)
+                      f"{harness.fmt_rate(c.batch_size * c.steps / best)} steps/s", flush=True)
 
     results = []
     for c in configs:
-        best = min(c.run_times)
-        median = statistics.median(c.run_times)
+        timing = harness.summary(c.run_times)
+        best, median = timing["best_s"], timing["median_s"]
         results.append({
             "impl": c.impl,
             "env": c.env,
@@ -246,51 +221,22 @@ def main(argv=None) -> dict:
     # Readable table: one row per (env, batch size), one column per implementation.
     columns = [("rlmeta", p) for p in args.presets] + [("gymnax", "default")]
     heads = [f"ours:{p}" for p in args.presets] + ["gymnax"]
-    print(f"\nEnv steps per second (best of {args.repeats} timed runs; "
-          f"jax {jax.__version__}, {device.platform}, {os.cpu_count()} CPUs)")
+    print(f"\nEnv steps per second (best of {args.repeats} timed runs)")
     line = f"{'env':12s} {'B':>5s} " + " ".join(f"{h:>17s}" for h in heads)
     line += f" {'ours/gymnax':>12s}"
     print(line)
     print("-" * len(line))
     for name in ENVS:
         for b in args.batch_sizes:
-            cells = [fmt_rate(rates[(i, name, p, b)]) for i, p in columns]
+            cells = [harness.fmt_rate(rates[(i, name, p, b)]) for i, p in columns]
             ratio = ratio_of.get((name, b))
             print(f"{name:12s} {b:5d} " + " ".join(f"{x:>17s}" for x in cells)
                   + (f" {ratio:12.3f}" if ratio else f" {'-':>12s}"))
     print("ours/gymnax: our `gymnasium` preset over gymnax's default params "
           "(> 1: ours is faster)")
 
-    report = {
-        "benchmark": "env_throughput",
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "jax_version": jax.__version__,
-        "jaxlib_version": _version("jaxlib"),
-        "gymnax_version": _version("gymnax"),
-        "platform": device.platform,
-        "device": str(device),
-        "device_kind": device.device_kind,
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "python": platform.python_version(),
-        "args": {"steps": args.steps, "repeats": args.repeats,
-                 "batch_sizes": args.batch_sizes, "target_s": args.target_s,
-                 "presets": args.presets},
-        "total_s": time.perf_counter() - t_start,
-        "results": results,
-        "ratios": ratios,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    return report
-
-
-def _version(dist: str) -> str | None:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:  # pragma: no cover
-        return None
+    return harness.write(args.out, "env_throughput", args,
+                         total_s=harness.now() - t_start, results=results, ratios=ratios)
 
 
 if __name__ == "__main__":

@@ -1,83 +1,76 @@
 """Inner-loop throughput: whole Dyna-DQN phases, in real env steps and updates per second.
 
-What is timed is what training runs: one decision (``dyna.phase`` then ``dyna.plan(K)``), ``jax.jit(jax.vmap(decision, in_axes=(0, None)),
-donate_argnums=0)`` over a batch of ``B`` independent runs, with K passed unbatched (a
-Python int). rlmeta.dyna intends the planning ``lax.cond`` to stay a real branch then, so
-that K = 0 skips the synthetic work; the breakdown times ``plan(K=0)`` to check it (with
-the predicate ``K > 0 and phase > 0`` batched through ``state.phase``, vmap turns the cond
-into a select and K = 0 computes, then discards, the planning). One phase = planning with
-K (P synthetic steps, one DQN update each), P real steps
-(one DQN update each), model training on all of D (early stopping, up to 30 epochs),
-model-error statistics and the learning-curve evaluation. One compiled program per
-(env, B) serves every K.
+What is timed is what training runs: one decision (``dyna.phase`` then ``dyna.plan(K)``,
+`harness.decision`), ``jit(shard_runs(vmap(decision)), donate_argnums=0)`` over a batch
+of ``B`` independent runs split over one XLA CPU device per core (``--devices``), with K
+passed unbatched (a Python int), so that the planning ``lax.cond`` stays a real branch and
+K = 0 skips the synthetic work (``--breakdown`` checks it). One phase = planning with K
+(P synthetic steps, one DQN update each), P real steps (one DQN update each), model
+training on all of D (early stopping, up to 30 epochs), model-error statistics and the
+learning-curve evaluation. One compiled program per (env, B) serves every K.
 
 Default measurement (per env, B, K): a fresh run (``DynaConfig.paper(env)``, env preset
 ``paper-train``), one untimed warm-up phase (phase 1, which never plans), then
-``--phases`` (default 2) timed phases, i.e. phases 2..1+phases: buffer sizes P..3P at the
-start of timing. Phases get dearer as D grows (model training covers all of D), so this
-is the *early-run* cost; ``--fill-steps N/2`` measures the mid-run cost instead (warm-up
-phases, with K = ``--fill-k``, until D holds at least that many transitions). All K of
-one (env, B) start from copies of the same warm-up state.
+``--phases`` (default 2) timed phases: the *early-run* cost (D holds P..3P transitions).
+Phases get dearer as D grows (model training covers all of D); ``--fill-steps N/2``
+measures the mid-run cost (warm-up phases with K = ``--fill-k`` until D holds that many).
+All K of one (env, B) start from copies of the same warm-up state. Also reported:
+compile time (apart), peak RSS, XLA's memory analysis and a FLOP estimate (`flop_costs`).
 
-Also reported: compile time (``lower().compile()``, apart), peak RSS, XLA's memory
-analysis, a time breakdown of one phase for ``--breakdown-batch`` (plan K=16 / plan K=0 /
-model.train / evaluate / residual = acting + real updates + model-error statistics), an
-optional ``--sweep-capacity`` check that per-step cost does not grow with the buffer
-capacity, and a FLOP estimate (see ``flop_costs``).
+Options that answer "where does the time go":
+
+- ``--breakdown``: one phase at ``--breakdown-batch`` split into plan(K) / plan(0) /
+  model.train (and the other model batching on the same inputs) / evaluate / residual
+  (acting + real updates + model-error statistics), each part jitted and vmapped alone.
+- ``--profile``: instead of the sweep, an op-level `jax.profiler` trace (`harness.op_profile`)
+  of ``plan`` (K = ``--profile-k``) and of a K = 0 ``phase`` of a plain-vmap batch of
+  ``--profile-batch`` runs on one device, after ``--profile-fill-phases`` phases at
+  P = ``--profile-phase-steps`` (buffer capacity the paper's); per loop step, by op
+  category, with the costliest ops. Tracing adds per-op overhead: read the split.
+- ``--sweep-capacity``: one K = 0 phase at fixed P for several buffer capacities (per-step
+  cost should not grow with capacity).
 
 Usage::
 
-    python benchmarks/inner_loop.py                                  # full default sweep
-    python benchmarks/inner_loop.py --quick                          # ~1-2 min smoke run
-    python benchmarks/inner_loop.py --envs mountaincar --batch-sizes 16 --k 16 --phases 1
-    python benchmarks/inner_loop.py --fill-steps 75000 --envs mountaincar
-    python benchmarks/inner_loop.py --sweep-capacity --no-main --no-breakdown
+    python -m benchmarks.inner_loop --quick                  # ~2 min smoke run (scratch out)
+    python -m benchmarks.inner_loop                          # full sweep, 1-2 h on 2 cores
+    python -m benchmarks.inner_loop --envs mountaincar --batch-sizes 16 --k 16 --phases 1
+    python -m benchmarks.inner_loop --batch-sizes 32 64 --phases 1 --breakdown --breakdown-batch 32
+    python -m benchmarks.inner_loop --fill-steps 75000 --envs mountaincar
+    python -m benchmarks.inner_loop --profile --envs mountaincar     # ~2 min
+
+Writes ``benchmarks/results/inner_loop.json`` (``--profile``: ``inner_loop_profile.json``;
+``--quick``: a scratch file under the temp dir), or ``--out``.
 """
 
 from __future__ import annotations
 
-import argparse
-import datetime
-import importlib.metadata
-import json
-import math
-import os
 import dataclasses
-import platform
-import resource
+import json
 import sys
-import time
 import types
-from pathlib import Path
 from typing import Any
 
-# One XLA CPU device per core (before jax starts its backend): each Setup splits its batch
-# over them with rlmeta.parallel.shard_runs, as training does. --devices 1 disables it.
-if "--devices" in sys.argv:
-    _n = sys.argv[sys.argv.index("--devices") + 1]
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={_n}")
-elif "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={os.cpu_count()}")
+from benchmarks import harness
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# One XLA CPU device per core (before jax starts its backend), as training does;
+# --devices N to choose. --profile traces the one-device program.
+harness.host_devices(default=1 if "--profile" in sys.argv[1:] else None)
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # run as a script from a checkout without installing
-    sys.path.insert(0, str(REPO))
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
+from benchmarks.harness import (  # noqa: E402
+    compile_timed, copy_tree, fmt_rate, maxrss_mb, now, timed)
 from rlmeta import buffer as replay  # noqa: E402
-from rlmeta.dqn import make_dqn  # noqa: E402
 from rlmeta.compaction import CompactionConfig  # noqa: E402
+from rlmeta.dqn import make_dqn  # noqa: E402
 from rlmeta.dyna import DynaConfig, make_dyna, phase_keys  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
 from rlmeta.model import VALIDATION_EVERY, ModelConfig, make_model  # noqa: E402
 from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
 
-DEFAULT_OUT = REPO / "benchmarks" / "results" / "inner_loop.json"
 ENVS = ("mountaincar", "acrobot")
 
 MEASURES = (
@@ -92,37 +85,6 @@ MEASURES = (
 
 # ---------------------------------------------------------------------------------------
 # helpers
-
-
-def now() -> float:
-    return time.perf_counter()
-
-
-def timed(fn, *args):
-    """``(seconds, result)`` of ``fn(*args)`` ended with ``block_until_ready``."""
-    t0 = now()
-    out = jax.block_until_ready(fn(*args))
-    return now() - t0, out
-
-
-def compile_timed(jitted, *args):
-    t0 = now()
-    compiled = jitted.lower(*args).compile()
-    return now() - t0, compiled
-
-
-def copy_tree(tree):
-    return jax.tree.map(lambda x: x.copy(), tree)
-
-
-def tree_bytes(tree) -> int:
-    return int(sum(x.nbytes for x in jax.tree.leaves(tree)))
-
-
-def maxrss_mb() -> float:
-    """Peak resident set size of this process so far (Linux: ru_maxrss is in KiB)."""
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return rss / 1024.0 if sys.platform != "darwin" else rss / 2**20
 
 
 def device_memory() -> dict | None:
@@ -159,23 +121,6 @@ def xla_flops(compiled) -> float | None:
     if not ca or "flops" not in ca:
         return None
     return float(ca["flops"])
-
-
-def fmt_rate(x: float | None) -> str:
-    if x is None or not math.isfinite(x):
-        return "-"
-    if x >= 1e6:
-        return f"{x / 1e6:.2f}M"
-    if x >= 1e3:
-        return f"{x / 1e3:.1f}k"
-    return f"{x:.0f}"
-
-
-def _version(dist: str) -> str | None:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:  # pragma: no cover
-        return None
 
 
 # ---------------------------------------------------------------------------------------
@@ -259,16 +204,6 @@ def with_compaction(model_config: ModelConfig, enabled: bool) -> ModelConfig:
         **{**dataclasses.asdict(model_config.compaction), "enabled": enabled}))
 
 
-def decision(dyna):
-    """One decision's work, ``(state, k) -> (state, (PhaseStats, PlanStats))``: a phase,
-    then the planning with K that follows it."""
-    def fn(state, k):
-        state, stats = dyna.phase(state)
-        state, plans = dyna.plan(state, k)
-        return state, (stats, plans)
-    return fn
-
-
 def merged(stats):
     """A decision's (PhaseStats, PlanStats) as one namespace of numpy arrays."""
     return types.SimpleNamespace(**{f: np.asarray(getattr(x, f)) for x in stats
@@ -291,12 +226,12 @@ class Setup:
         self.mesh = batch_mesh(batch)  # the largest device count dividing B
         init = jax.jit(shard_runs(self.dyna.init, (0, None), self.mesh))
         self.state = jax.block_until_ready(init(keys, self.params))
-        phase = jax.jit(shard_runs(decision(self.dyna), (0, None), self.mesh),
+        phase = jax.jit(shard_runs(harness.decision(self.dyna), (0, None), self.mesh),
                         donate_argnums=0)
         self.compile_s, self.phase = compile_timed(phase, self.state, 0)
         self.memory = memory_analysis(self.phase)
         self.xla_phase_flops = xla_flops(self.phase)
-        self.state_bytes = tree_bytes(self.state)
+        self.state_bytes = harness.tree_bytes(self.state)
 
     def run_phases(self, state, k: int, n: int):
         """``n`` phases with K = k from ``state`` (donated): (state, [seconds], [stats])."""
@@ -386,12 +321,6 @@ def warm_up(setup: Setup, fill_steps: int, fill_k: int, max_phases: int) -> tupl
 # breakdown of one phase
 
 
-def _phase_keys(keys):
-    """The (train, eval) keys of the next phase from a batch of run keys (`phase_keys`)."""
-    parts = jax.vmap(phase_keys)(keys)
-    return parts.train, parts.evaluation
-
-
 def breakdown(setup: Setup, state, k_plan: int) -> dict:
     """Times of plan(K), plan(0), model.train, evaluate and the K=0 phase from ``state``
     (kept). The residual, K=0 phase - plan(0) - model.train - evaluate, is acting + real
@@ -404,13 +333,14 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
     plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None)))
     train = jax.jit(jax.vmap(model.train))
     evaluate = jax.jit(jax.vmap(dyna.evaluate, in_axes=(0, 0, None)), static_argnums=2)
-    train_keys, eval_keys = _phase_keys(state.key)
+    keys = jax.vmap(phase_keys)(state.key)  # the keys the phase derives from state.key
+    train_keys, eval_keys = keys.train, keys.evaluation
     out: dict[str, Any] = {"env": setup.env_name, "batch_size": setup.batch, "k_plan": k_plan,
                            "buffer_size_at_start": int(np.asarray(state.step)[0])}
     compile_s = {}
 
     compile_s["plan"], plan_c = compile_timed(plan, state, k_plan)
-    t_plan, (_, n_syn) = timed(plan_c, state, k_plan)
+    t_plan, (_, plans) = timed(plan_c, state, k_plan)
     # plan(K=0) is what a K=0 phase spends on planning: ~0 if the planning lax.cond stays
     # a real branch under vmap, as much as plan(K) if vmap turned it into a select (both
     # branches computed) because its predicate is batched.
@@ -448,7 +378,7 @@ def breakdown(setup: Setup, state, k_plan: int) -> dict:
         "plan_K0_s": t_plan0,
         "k0_skips_planning": bool(t_plan0 < 0.5 * t_plan),
         "phase_K_estimate_s": phase_k,
-        "synthetic_updates_per_run": int(np.asarray(n_syn)[0]),
+        "synthetic_updates_per_run": int(np.asarray(plans.synthetic_updates)[0]),
         "model_epochs_kept_in_phase": stats.model_epochs.tolist(),
         "model_epochs_kept_in_breakdown": epochs.tolist(),
         "model_epochs_kept_max": int(epochs.max()),
@@ -481,7 +411,7 @@ def sweep_capacity(env_name: str, preset: str, capacities, batch: int, phase_ste
         state, times, stats = setup.run_phases(state, 0, 1)
         # model.train on its own (same inputs as inside the phase), to split it out.
         model = setup.dyna.model
-        train_keys, _ = _phase_keys(keep.key)
+        train_keys = jax.vmap(phase_keys)(keep.key).train
         _, train_c = compile_timed(jax.jit(jax.vmap(model.train)), keep.model, state.real,
                                    train_keys)
         t_train, _ = timed(train_c, keep.model, state.real, train_keys)
@@ -506,16 +436,43 @@ def sweep_capacity(env_name: str, preset: str, capacities, batch: int, phase_ste
 
 
 # ---------------------------------------------------------------------------------------
+# op-level profile of plan and phase
+
+
+def profile(env_name: str, preset: str, batch: int, phase_steps: int, fill_phases: int,
+            k: int, top: int) -> dict:
+    """`harness.op_profile` of ``plan`` (K = k) and a K = 0 ``phase`` (plain jit(vmap),
+    one device) after ``fill_phases`` phases, per loop step (P per call)."""
+    env, params = make(env_name, preset)
+    config = DynaConfig.paper(env_name, phase_steps=phase_steps)
+    dyna = make_dyna(env, config)
+    state = jax.jit(jax.vmap(dyna.init, in_axes=(0, None)))(
+        jax.random.split(jax.random.PRNGKey(0), batch), params)
+    # K traced: the one compiled phase program fills the batch and is then profiled.
+    phase = jax.jit(jax.vmap(dyna.phase)).lower(state).compile()
+    for _ in range(fill_phases):
+        state, _ = phase(state)
+    plan = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(state, k).compile()
+    out = {"env": env_name, "batch_size": batch, "phase_steps": phase_steps,
+           "fill_phases": fill_phases, "k": k}
+    for name, (compiled, call_args) in {"plan": (plan, (state, k)),
+                                        "phase": (phase, (state,))}.items():
+        jax.block_until_ready(compiled(*call_args))  # warm-up
+        rec = harness.op_profile(compiled, call_args, phase_steps, top)
+        rec["traced_us_per_run_step"] = rec["traced_us_per_step"] / batch
+        out[name] = rec
+        print(f"\n{env_name} {name}, B={batch}, P={phase_steps}: traced "
+              f"{rec['traced_us_per_run_step']:.1f} us per run-step")
+        harness.print_profile(rec, top=top)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
 # main
 
 
 def parse_args(argv=None):
-    ap = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0],
-        epilog="Default measurement: " + MEASURES,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output path")
+    ap = harness.parser(__doc__, "inner_loop")
     ap.add_argument("--envs", nargs="+", default=list(ENVS), choices=list(ENVS))
     ap.add_argument("--preset", default="paper-train", help="env preset (rlmeta.envs.make)")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 16, 64, 256],
@@ -528,12 +485,21 @@ def parse_args(argv=None):
                          "(rounded up to whole phases; 0: one warm-up phase), e.g. N/2 "
                          "for the mid-run cost")
     ap.add_argument("--fill-k", type=int, default=0, help="K of the untimed warm-up phases")
-    ap.add_argument("--breakdown-batch", type=int, default=16,
-                    help="B of the per-env breakdown (plan / model.train / evaluate / rest)")
-    ap.add_argument("--breakdown-k", type=int, default=16, help="K of the breakdown's plan")
-    ap.add_argument("--no-breakdown", action="store_true", help="skip the breakdown")
     ap.add_argument("--no-main", action="store_true",
                     help="skip the (env, B, K) throughput sweep")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also split one phase: plan / model.train / evaluate / rest")
+    ap.add_argument("--breakdown-batch", type=int, default=16, help="B of the breakdown")
+    ap.add_argument("--breakdown-k", type=int, default=16, help="K of the breakdown's plan")
+    ap.add_argument("--profile", action="store_true",
+                    help="instead of the sweep: op-level trace of plan and phase (one device)")
+    ap.add_argument("--profile-batch", type=int, default=16, help="B of --profile")
+    ap.add_argument("--profile-phase-steps", type=int, default=2000,
+                    help="P of --profile (must divide N; small keeps the trace small)")
+    ap.add_argument("--profile-fill-phases", type=int, default=2,
+                    help="K = 0 phases before tracing")
+    ap.add_argument("--profile-k", type=int, default=16, help="K of the traced plan")
+    ap.add_argument("--top", type=int, default=25, help="costliest ops listed by --profile")
     ap.add_argument("--sweep-capacity", action="store_true",
                     help="also time one K=0 phase at fixed P for several buffer capacities")
     ap.add_argument("--capacities", type=int, nargs="+", default=[4000, 40000, 150000],
@@ -544,35 +510,46 @@ def parse_args(argv=None):
     ap.add_argument("--no-flops", action="store_true", help="skip the FLOP estimate")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--devices", type=int, default=None,
-                    help="XLA CPU devices to split each batch over (default: one per core)")
+                    help="XLA CPU devices to split each batch over (default: one per core; "
+                         "read before jax starts, so only from the command line)")
     ap.add_argument("--plain-model-vmap", action="store_true",
                     help="train the models with a plain vmap (every run steps until the "
-                         "batch's slowest stops) instead of the compacting batching rule: "
-                         "the before of that optimisation")
+                         "batch's slowest stops) instead of the compacting batching rule")
     ap.add_argument("--quick", action="store_true",
                     help="tiny smoke run: B 1 and 4, N=2000, P=500, 3 model epochs, 1 timed "
                          "phase, breakdown at B=4, capacities 1000 4000 (with "
-                         "--sweep-capacity, P=500, B=4); sizes given explicitly still win")
+                         "--sweep-capacity, P=500, B=4), profile B=4 P=500 1 fill phase; "
+                         "sizes given explicitly still win; default --out in the temp dir")
     args = ap.parse_args(argv)
+    harness.require_positive(ap, args, "batch_sizes", "phases", "breakdown_batch",
+                             "profile_batch", "profile_phase_steps", "profile_fill_phases",
+                             "profile_k", "top", "sweep_batch", "sweep_phase_steps")
+    defaults = ap.parse_args([])
     if args.quick:
-        defaults = ap.parse_args([])
         for name, value in (("batch_sizes", [1, 4]), ("phases", 1), ("breakdown_batch", 4),
                             ("capacities", [1000, 4000]), ("sweep_batch", 4),
-                            ("sweep_phase_steps", 500)):
+                            ("sweep_phase_steps", 500), ("profile_batch", 4),
+                            ("profile_phase_steps", 500), ("profile_fill_phases", 1)):
             if getattr(args, name) == getattr(defaults, name):
                 setattr(args, name, value)
-        if args.out == defaults.out:
-            args.out = REPO / "benchmarks" / "results" / "inner_loop_quick.json"
+    if args.out == defaults.out and (args.quick or args.profile):
+        name = "inner_loop_profile.json" if args.profile else "inner_loop.json"
+        args.out = (harness.SCRATCH if args.quick else harness.RESULTS) / name
     return args
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
     device = jax.devices()[0]
-    print(f"jax {jax.__version__} on {device.platform} ({device.device_kind}), "
-          f"{os.cpu_count()} CPUs{'; QUICK smoke configuration' if args.quick else ''}",
+    print(harness.describe() + ("; QUICK smoke configuration" if args.quick else ""),
           flush=True)
     t_start = now()
+    if args.profile:
+        profiles = [profile(e, args.preset, args.profile_batch, args.profile_phase_steps,
+                            args.profile_fill_phases, args.profile_k, args.top)
+                    for e in args.envs]
+        return harness.write(args.out, "inner_loop_profile", args, total_s=now() - t_start,
+                             results=profiles)
     results, breakdowns, flops_by_env, sweep = [], [], {}, []
 
     for env_name in args.envs:
@@ -581,7 +558,7 @@ def main(argv=None) -> dict:
         flops = {} if args.no_flops else flop_costs(env, config)
         flops_by_env[env_name] = flops
         batches = [] if args.no_main else list(args.batch_sizes)
-        if not args.no_breakdown and args.breakdown_batch not in batches:
+        if args.breakdown and args.breakdown_batch not in batches:
             batches.append(args.breakdown_batch)
         for b in sorted(batches):
             print(f"[{env_name} B={b}] N={config.total_steps} P={config.phase_steps}",
@@ -593,7 +570,7 @@ def main(argv=None) -> dict:
             timed_phases = args.phases if (not args.no_main and b in args.batch_sizes) else 0
             state, n_warm = warm_up(setup, args.fill_steps, args.fill_k,
                                     max(timed_phases, 1))
-            if not args.no_breakdown and b == args.breakdown_batch:
+            if args.breakdown and b == args.breakdown_batch:
                 bd = breakdown(setup, state, args.breakdown_k)
                 bd["warmup_phases"] = n_warm
                 breakdowns.append(bd)
@@ -626,47 +603,27 @@ def main(argv=None) -> dict:
 
     total_s = now() - t_start
     print_tables(results, breakdowns, sweep, device)
-    report = {
-        "benchmark": "inner_loop",
-        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "jax_version": jax.__version__,
-        "jaxlib_version": _version("jaxlib"),
-        "platform": device.platform,
-        "device": str(device),
-        "device_kind": device.device_kind,
-        "device_count": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "python": platform.python_version(),
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "configs": {e: _config_dict(make_config(e, args.quick)) for e in args.envs},
-        "measures": MEASURES,
-        "flops_per_update": flops_by_env,
-        "flops_note": ("est_gflop = (real + synthetic DQN updates) * flops_per_update.dqn_update"
-                       " + model minibatch updates * flops_per_update.model_update (XLA cost "
-                       "analysis of the loop-free update functions); acting, env steps, model"
-                       " rollouts and validation passes are left out, so it is a lower bound."
-                       " xla_cost_analysis_flops_loop_bodies_once is XLA's count for the whole"
-                       " phase program, which counts every loop body once: not a total."),
-        "model_updates_note": ("model_minibatch_updates = sum over runs and phases of epochs_run"
-                               " * ceil(n_train / batch), n_train = size - size // 5, "
-                               "epochs_run = min(epochs_kept + 1, max_epochs) (the rejected "
-                               "epoch that stops training is computed too). Under vmap the "
-                               "training while_loop runs until the batch's slowest run stops "
-                               "(finished runs masked): model_minibatch_updates_computed = "
-                               "B * epochs_run(max over the batch) * ceil(n_train / batch) "
-                               "per phase is what the program executes, so model-training "
-                               "time follows the batch's maximum epochs, not the mean."),
-        "peak_rss_mb": maxrss_mb(),
-        "total_s": total_s,
-        "results": results,
-        "breakdown": breakdowns,
-        "capacity_sweep": sweep,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out} ({total_s:.0f}s)")
-    return report
+    return harness.write(
+        args.out, "inner_loop", args,
+        configs={e: _config_dict(make_config(e, args.quick)) for e in args.envs},
+        measures=MEASURES,
+        flops_per_update=flops_by_env,
+        flops_note=("est_gflop = (real + synthetic DQN updates) * flops_per_update.dqn_update"
+                    " + model minibatch updates * flops_per_update.model_update (XLA cost "
+                    "analysis of the loop-free update functions); acting, env steps, model"
+                    " rollouts and validation passes are left out, so it is a lower bound."
+                    " xla_cost_analysis_flops_loop_bodies_once is XLA's count for the whole"
+                    " phase program, which counts every loop body once: not a total."),
+        model_updates_note=("model_minibatch_updates = sum over runs and phases of epochs_run"
+                            " * ceil(n_train / batch), n_train = size - size // 5, "
+                            "epochs_run = min(epochs_kept + 1, max_epochs) (the rejected "
+                            "epoch that stops training is computed too). Under vmap the "
+                            "training while_loop runs until the batch's slowest run stops "
+                            "(finished runs masked): model_minibatch_updates_computed = "
+                            "B * epochs_run(max over the batch) * ceil(n_train / batch) "
+                            "per phase is what the program executes, so model-training "
+                            "time follows the batch's maximum epochs, not the mean."),
+        total_s=total_s, results=results, breakdown=breakdowns, capacity_sweep=sweep)
 
 
 def _config_dict(config: DynaConfig) -> dict:
@@ -705,7 +662,8 @@ def print_tables(results, breakdowns, sweep, device) -> None:
     for bd in breakdowns:
         print(f"\nBreakdown of one phase: {bd['env']} B={bd['batch_size']}, D = "
               f"{bd['buffer_size_at_start']} at start (K={bd['k_plan']} phase ~ "
-              f"{bd['phase_K_estimate_s']:.2f}s = K=0 phase - plan(0) + plan(K); model epochs kept, max "
+              f"{bd['phase_K_estimate_s']:.2f}s = K=0 phase - plan(0) + plan(K); "
+              f"model epochs kept, max "
               f"over batch: {bd['model_epochs_kept_max']})")
         for name, t in bd["seconds"].items():
             print(f"  {name:40s} {t:8.2f}s {100 * bd['fraction_of_K_phase'][name]:6.1f}%")

@@ -1,4 +1,4 @@
-"""A whole paper-config Dyna-DQN run, timed phase by phase (the inner loop's headline).
+"""A whole paper-config Dyna-DQN run, timed decision by decision (the inner loop's headline).
 
 What is timed is what a study runs: B inner runs (``--batch``, default 64) of the paper
 config (``DynaConfig.paper(env)``, all N / P phases) with a fixed K (``--k``, default 16),
@@ -8,51 +8,39 @@ apart. Output: per decision the wall time, the real env steps/s of that call, th
 kept model epochs; the aggregate real env steps/s of the whole run (B * N / sum of the
 calls' times); the commit of the `rlmeta` package that ran.
 
-    python benchmarks/whole_run.py --env mountaincar --batch 64 --k 16     # ~5-8 min on 2 cores
+    python -m benchmarks.whole_run --env mountaincar --batch 64 --k 16   # ~12 min on 2 cores
+    python -m benchmarks.whole_run --k 0 --phases 2                      # the first 2 decisions
 
-The script also runs against revisions from before the `phase`/`plan` split (their
-``run_phase(state, K)`` plans with the previous decision's K, then takes the phase): point
-``PYTHONPATH`` at that revision's tree and run this file by its path. The work of a
-whole run is the same in both (N / P phases, N / P plannings); per call, the old API's
-call i is "planning after phase i - 1, then phase i", the new one's "phase i, then its
-planning".
+Other revisions: put that revision's tree first on the path and keep Python from putting
+the working directory before it (``-P``), e.g. ``PYTHONPATH=/path/to/old/tree:. python -P
+-m benchmarks.whole_run``; the report's ``environment.rlmeta_path`` / ``rlmeta_commit``
+say which ran. Revisions from before the `phase`/`plan` split (``run_phase(state, K)``,
+which plans with the previous decision's K, then takes the phase) are supported: the work
+of a whole run is the same in both (N / P phases, N / P plannings); per call, the old
+API's call i is "planning after phase i - 1, then phase i", the new one's "phase i, then
+its planning". Only `make_dyna`, `DynaConfig.paper`, `rlmeta.envs.make` and
+`rlmeta.parallel` are used, which such revisions have.
+
+Writes ``benchmarks/results/whole_run.json`` (``--out``).
 """
 
 from __future__ import annotations
 
-import argparse
-import os
-import subprocess
-import sys
-import time
-from pathlib import Path
+from benchmarks import harness
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import json_report  # noqa: E402
-
-from rlmeta.parallel import host_device_flag  # noqa: E402
-
-host_device_flag()  # one CPU device per core, before jax initialises
+harness.host_devices()  # one CPU device per core, before jax initialises
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-import rlmeta  # noqa: E402
 from rlmeta.dyna import DynaConfig, make_dyna  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
 from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
 
 
-def _commit(path: str) -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=path, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def decision_program(dyna, mesh):
-    """``(state, k) -> (state, phase_stats)``: one decision's work, jitted and sharded."""
+    """``(step, final)``: ``step(state, k) -> (state, phase_stats)``, one decision's work,
+    jitted and sharded; ``final`` the last planning of an old-API run (else None)."""
     if hasattr(dyna, "phase"):
         def decision(state, k):
             state, stats = dyna.phase(state)
@@ -67,18 +55,18 @@ def decision_program(dyna, mesh):
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = harness.parser(__doc__, "whole_run")
     ap.add_argument("--env", default="mountaincar", choices=["mountaincar", "acrobot"])
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--k", type=int, default=16)
     ap.add_argument("--phases", type=int, default=None,
                     help="stop after this many decisions (default: the whole run)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path,
-                    default=Path(__file__).parent / "results" / "whole_run.json")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="XLA CPU devices (default: one per core; command line only)")
     args = ap.parse_args(argv)
 
+    print(harness.describe(), flush=True)
     env, params = make(args.env, "paper-train")
     config = DynaConfig.paper(args.env)
     dyna = make_dyna(env, config)
@@ -87,22 +75,17 @@ def main(argv=None) -> dict:
     state = jax.block_until_ready(init(jax.random.split(jax.random.PRNGKey(args.seed),
                                                         args.batch), params))
     step, final = decision_program(dyna, mesh)
-    t0 = time.perf_counter()
-    step = step.lower(state, args.k).compile()
-    compile_s = time.perf_counter() - t0
+    compile_s, step = harness.compile_timed(step, state, args.k)
     if final is not None:
-        t0 = time.perf_counter()
-        final = final.lower(state, args.k).compile()
-        compile_s += time.perf_counter() - t0
+        final_s, final = harness.compile_timed(final, state, args.k)
+        compile_s += final_s
 
     old_api = final is not None
     phases = args.phases or config.num_phases
     calls = []
     for i in range(phases):
         k = 0 if (old_api and i == 0) else args.k  # old API: the first call plans nothing
-        t0 = time.perf_counter()
-        state, stats = jax.block_until_ready(step(state, k))
-        dt = time.perf_counter() - t0
+        dt, (state, stats) = harness.timed(step, state, k)
         calls.append({"decision": i + 1, "seconds": dt,
                       "real_steps_per_sec": args.batch * config.phase_steps / dt,
                       "mean_model_epochs": float(np.mean(np.asarray(stats.model_epochs))),
@@ -111,19 +94,15 @@ def main(argv=None) -> dict:
               f"{calls[-1]['real_steps_per_sec']:8.0f} real steps/s, "
               f"epochs {calls[-1]['mean_model_epochs']:.2f}", flush=True)
     if old_api and phases == config.num_phases:
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(final(state, args.k))
-        calls[-1]["seconds"] += time.perf_counter() - t0  # the last decision's planning
+        dt, state = harness.timed(final, state, args.k)
+        calls[-1]["seconds"] += dt  # the last decision's planning
     total = sum(c["seconds"] for c in calls)
     aggregate = args.batch * config.phase_steps * phases / total
     print(f"compile {compile_s:.1f} s; {phases} decisions in {total:.1f} s: "
           f"{aggregate:.0f} real env steps/s aggregate", flush=True)
-    package = os.path.dirname(os.path.abspath(rlmeta.__file__))
-    return json_report.write(
-        args.out, "whole_run", args,
-        rlmeta_commit=_commit(package), rlmeta_path=package, api="run_phase" if old_api
-        else "phase+plan", jax=jax.__version__, devices=mesh.size,
-        device_kind=jax.devices()[0].device_kind, compile_s=compile_s, total_s=total,
+    return harness.write(
+        args.out, "whole_run", args, api="run_phase" if old_api else "phase+plan",
+        devices=mesh.size, compile_s=compile_s, total_s=total,
         real_env_steps_per_sec=aggregate, calls=calls)
 
 

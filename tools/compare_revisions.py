@@ -5,14 +5,18 @@ same phase with that tree and with the working tree (``--after``, default: the w
 tree as it is), each in its own process, alternating ``--rounds`` times (B A B A ...), so
 that a noisy machine's slow spells hit both. Each process builds the same start state
 (``--fill-phases`` phases with K = 0 from a fixed seed, the paper config) with the same
-compiled ``jit(vmap(phase then plan))`` (``run_phase`` at revisions before the split) (compile time reported apart), runs it once more to warm up, then
-times ``--repeats`` calls (each ended with `block_until_ready`) and saves the phase's
+compiled ``jit(vmap(phase then plan))`` (``run_phase`` at revisions before the split;
+compile time reported apart), runs it once more to warm up, then times ``--repeats`` calls (each ended with `block_until_ready`) and saves the phase's
 outputs; the parent checks that both revisions produced the same bits.
 
-    python benchmarks/compare_revisions.py --before HEAD~1          # ~8 min on 2 cores
-    python benchmarks/compare_revisions.py --before aaef86f --env acrobot --batch 32
+    python -m tools.compare_revisions --before HEAD~1          # ~8 min on 2 cores
+    python -m tools.compare_revisions --before aaef86f --env acrobot --batch 32
 
-Writes ``benchmarks/results/compare_revisions.json`` (``--out``): per round and revision
+Each child process runs with its cwd and ``PYTHONPATH`` at one revision's tree, so it
+imports that revision's `rlmeta`; this process imports only `benchmarks.harness` (for the
+report). Writes ``compare_revisions.json`` under the temp dir's ``rlmeta-benchmarks/``
+(``--out``; A/B results are evidence for a change, not a benchmark's latest figures, so
+they are not kept under ``benchmarks/results/``): per round and revision
 the compile time and every timed call; per revision the best and median steps/s; and
 whether the outputs are bit-identical (else the largest absolute difference per leaf).
 Only the revisions' own `rlmeta` package is used: the measured program is built from the
@@ -21,7 +25,6 @@ public API (`make_dyna`, `DynaConfig.paper`, `rlmeta.envs.make`), which both mus
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -30,8 +33,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import json_report  # noqa: E402
+from benchmarks import harness
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -106,8 +108,8 @@ def compare_outputs(before: str, after: str) -> dict:
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = harness.parser(__doc__, "compare_revisions", prog="python -m tools.compare_revisions")
+    ap.set_defaults(out=harness.SCRATCH / "compare_revisions.json")
     ap.add_argument("--before", default="HEAD", help="git revision of the 'before'")
     ap.add_argument("--after", default=None,
                     help="git revision of the 'after' (default: the working tree)")
@@ -118,11 +120,8 @@ def main(argv=None) -> dict:
                     help="K = 0 phases before the timed one (>= 1, so that it plans)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=1, help="timed calls per process")
-    ap.add_argument("--out", type=Path,
-                    default=REPO / "benchmarks" / "results" / "compare_revisions.json")
     args = ap.parse_args(argv)
-    if args.batch < 1 or args.rounds < 1 or args.repeats < 1 or args.fill_phases < 1:
-        ap.error("--batch, --rounds, --repeats and --fill-phases must be >= 1")
+    harness.require_positive(ap, args, "batch", "rounds", "repeats", "fill_phases")
 
     def rev_id(rev):
         return subprocess.run(["git", "rev-parse", "--short", rev], cwd=REPO, check=True,
@@ -170,7 +169,7 @@ def main(argv=None) -> dict:
           f"{summary['after']['best_steps_per_sec']:,.0f} real steps/s ({speedup:.2f}x; after "
           f"faster in {wins}/{args.rounds} rounds); outputs bit-identical: "
           f"{equal['bit_identical']}")
-    return json_report.write(args.out, "compare_revisions", args, summary=summary,
+    return harness.write(args.out, "compare_revisions", args, summary=summary,
                              speedup_best=speedup, after_faster_rounds=wins, outputs=equal,
                              rounds=rounds)
 

@@ -1,0 +1,62 @@
+"""Smoke tests of the benchmark suite: the shared harness and one tiny benchmark run."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks import harness, step_cost
+
+BENCHMARKS = Path(harness.__file__).resolve().parent
+
+
+def test_harness_times_and_writes(tmp_path):
+    fn = jax.jit(lambda x: jnp.sin(x) @ x)
+    x = jnp.ones((8, 8))
+    compile_s, compiled = harness.compile_timed(fn, x)
+    timing = harness.time_calls(compiled, (x,), repeats=3)
+    assert compile_s > 0
+    assert len(timing["seconds"]) == 3
+    assert 0 < timing["best_s"] <= timing["median_s"]
+    assert jnp.allclose(timing.pop("result"), fn(x))
+    both = harness.time_interleaved({"a": (compiled, (x,)), "b": (compiled, (x,))}, 2)
+    assert [len(both[n]["seconds"]) for n in "ab"] == [2, 2]
+
+    report = harness.write(tmp_path / "r.json", "trivial", {"repeats": 3, "out": tmp_path},
+                           compile_s=compile_s, timing=timing)
+    saved = json.loads((tmp_path / "r.json").read_text())
+    assert saved == json.loads(json.dumps(report, default=str))
+    assert saved["benchmark"] == "trivial" and saved["args"]["out"] == str(tmp_path)
+    env = saved["environment"]
+    for key in ("device_kind", "device_count", "cpu_count", "python", "rlmeta_commit",
+                "rlmeta_dirty", "rlmeta_path"):
+        assert key in env
+    assert env["versions"]["jax"] == jax.__version__
+    assert saved["compile_s"] == compile_s and saved["timing"]["best_s"] == timing["best_s"]
+    assert saved["peak_rss_mb"] > 0
+
+
+def test_step_cost_tiny_run(tmp_path):
+    out = tmp_path / "step_cost.json"
+    report = step_cost.main(["--lanes", "1", "--steps", "2", "--repeats", "2",
+                             "--out", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["benchmark"] == "step_cost" == report["benchmark"]
+    (rec,) = saved["results"]
+    for name in ("dqn_update", "model_step"):
+        assert len(rec[name]["seconds"]) == 2
+        assert rec[name]["best_s"] <= rec[name]["median_s"]
+        assert rec[name]["compile_s"] > 0 and rec[name]["us_per_run"] > 0
+
+
+def test_scripts_patch_no_path_and_import_only_the_harness():
+    for path in BENCHMARKS.glob("*.py"):
+        text = path.read_text()
+        assert "sys.path" not in text, path.name
+        imported = set(re.findall(r"^\s*(?:from|import) benchmarks(?:\.| import )(\w+)", text,
+                                  re.MULTILINE))
+        assert imported <= {"harness"}, (path.name, imported)
