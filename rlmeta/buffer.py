@@ -4,7 +4,7 @@ Transitions ``(obs, action, reward, next_obs, terminated)`` are packed into the 
 single ``[capacity, 2 * obs_size + 3]`` float32 array. Why packed: on XLA CPU a buffer kept
 as several arrays and written inside `lax.scan` was copied whole every step at large
 capacity, while one array written with `dynamic_update_slice` is updated in place, so the
-per-step cost does not grow with capacity (see `benchmarks/inner_loop.py --sweep-capacity`).
+per-step cost does not grow with capacity (`python -m benchmarks.inner_loop --sweep-capacity`).
 Write before sampling in the same step for the same reason.
 
 The buffer is a ring: once full, new rows overwrite the oldest. rlmeta sizes the real

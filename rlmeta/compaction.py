@@ -9,7 +9,7 @@ them and scatters the results back: the cost follows the lanes still going. Whil
 than ``full_width_above`` of the batch is going, the body runs on the whole batch
 instead (stopped lanes masked, as the plain vmap does): wide batched kernels cost less
 per lane than narrow ones on large inputs (model training at D = 140k, B = 32: 0.24 vs
-0.35 s per run-epoch on 4 lanes; benchmarks/README.md).
+0.35 s per run-epoch on 4 lanes; benchmarks/README.md at commit 9f45cf6).
 
 Per lane the result is the plain loop's, up to the rounding of batched kernels, which
 differs with the number of lanes sharing them. Under nested vmaps only the innermost

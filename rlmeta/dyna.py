@@ -285,7 +285,7 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
             # No model yet (per run): discard what the untrained model's rollouts did.
             # Masking once here rather than in each of the P updates gives the same
             # result where there is a model (up to rounding) and saves ~30 selects per
-            # step (planning 1.11x under vmap: benchmarks/README.md).
+            # step (planning 1.11x under vmap: benchmarks/README.md at commit 9f45cf6).
             return (tree.select(has_model, new_agent, agent),
                     tree.select(has_model, synthetic, empty))
 

@@ -27,9 +27,10 @@ def _dense_bwd(residuals, grad_out):
     # Autodiff's kernel gradient is x^T g, a dot contracting the *leading* (minibatch)
     # axis of both operands; XLA:CPU does not hand that form to its fast small-matmul
     # library and falls back to a per-run loop of slow GEMMs (20-25% of a DQN or model
-    # step under vmap: benchmarks/profile_step.py). Materialising x^T first (the barrier
-    # stops XLA folding the transpose back into the dot's layout) gives the library's
-    # standard [M, K] x [K, N] form (on accelerators: one small transpose copy per layer).
+    # step under vmap: `python -m benchmarks.step_cost --profile`). Materialising x^T
+    # first (the barrier stops XLA folding the transpose back into the dot's layout) gives
+    # the library's standard [M, K] x [K, N] form (on accelerators: one small transpose
+    # copy per layer).
     # Same sums, other summation order: the bits differ.
     x, kernel = residuals
     x2 = x.reshape(-1, x.shape[-1])  # [rows, in]

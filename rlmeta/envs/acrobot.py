@@ -58,7 +58,7 @@ def observe(state: AcrobotState, params: AcrobotParams | None = None) -> jax.Arr
     """Observation ``[cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2]`` (shape ``[6]``)."""
     del params
     # jnp.array, not jnp.stack: under vmap stack builds [6, B] then transposes, which
-    # measured 1.3-1.46x slower at batch 1024 (benchmarks/env_step_variants.py).
+    # measured 1.3-1.46x slower at batch 1024 (benchmarks/env_step_variants.py at commit 9f45cf6).
     return jnp.array(
         [
             jnp.cos(state.theta1),
