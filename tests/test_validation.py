@@ -56,7 +56,7 @@ def _leaf_fields(obj, prefix=""):
 # The fields that are not numbers (choices, flags, names), by their last component;
 # a field of a new kind fails the walk below until it is listed here or walked.
 NOT_NUMERIC = {"env", "preset", "out", "stage", "approaches", "progress",
-               "coordinator_address", "allow_code_change", "loss", "enabled"}
+               "coordinator_address", "allow_code_change", "compare_to", "loss", "enabled"}
 
 
 def _replace(obj, path, value):
