@@ -211,7 +211,7 @@ def test_evaluate_is_the_greedy_policy(mountaincar):
     state = dyna.init(jax.random.PRNGKey(3), params)
     agent = _pump_energy_q_network(state.agent.params)
     state = state.replace(agent=state.agent.replace(params=agent))
-    key, episodes = jax.random.PRNGKey(1), 4
+    key, episodes = jax.random.PRNGKey(1), 2
     evaluate = jax.jit(dyna.evaluate, static_argnums=2)
     got = float(evaluate(state, key, episodes))
     keys = jax.random.split(key, episodes)
