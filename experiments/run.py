@@ -7,9 +7,10 @@
 
 Stages (``--stage``): ``train`` (2000 meta-episodes on ``paper-train`` in vmapped
 batches of B inner runs), ``evaluate`` (each approach: 100 inner runs on ``paper-test``),
-``report`` (table, CSV/JSON, figures); ``all`` runs them in order. Each stage
-checkpoints after every batch (atomic write) and rerunning the same command resumes
-where it stopped, with exactly the results of an uninterrupted run. A preset is only a
+``report`` (table, CSV/JSON, figures); ``all`` runs them in order; ``status`` prints how
+far the study in ``--out`` is. Each stage checkpoints after every batch (atomic write)
+and rerunning the same command resumes where it stopped, with exactly the results of an
+uninterrupted run. A preset is only a
 set of defaults: every field can be overridden (``--dyna.total-steps 30000``).
 
 Every option is range-checked before anything is written (exit 2). One process at a
@@ -58,8 +59,9 @@ class StudyConfig:
     """Defaults: paper (full protocol), small (~20-25 min on 2 cores), smoke (~1-2 min)."""
     out: str | None = None
     """Results directory (default: runs/<env>-<preset>)."""
-    stage: Literal["all", "train", "evaluate", "report"] = "all"
-    """Which stage(s) to run."""
+    stage: Literal["all", "train", "evaluate", "report", "status"] = "all"
+    """Which stage(s) to run; ``status`` prints the progress of the study in --out and
+    changes nothing (also while the study runs)."""
     seed: int = 0
     """Master seed: meta-training runs, the metareasoner, and the evaluation runs."""
     meta_episodes: int = 2000
@@ -523,10 +525,32 @@ def main(argv=None) -> int:
             lock.release()
 
 
+def _status(config: StudyConfig) -> int:
+    """``--stage status``: print the study's progress (no lock: it only reads)."""
+    from experiments.checkpoint import CheckpointError
+
+    out = output_dir(config)
+    if not os.path.exists(os.path.join(out, "config.json")):
+        print(f"error: no study in {out} (no config.json)", file=sys.stderr)
+        return 2
+    from experiments import study
+
+    try:
+        text = study.status(out)
+    except (CheckpointError, OSError, ValueError, KeyError, TypeError) as e:
+        print(f"error: cannot read the study in {out}: {_error_text(e)}", file=sys.stderr)
+        return 3
+    if config.process_id == 0:
+        print(text)
+    return 0
+
+
 def _run(config: StudyConfig, locks: list) -> int:
     """`main` after parsing: the output directory (lock appended to ``locks``), stages."""
     from experiments.checkpoint import CheckpointError
 
+    if config.stage == "status":
+        return _status(config)
     out, error, code = None, None, 2
     try:
         # Process 0 checks, locks and records the output directory; the others learn the

@@ -203,3 +203,51 @@ def report(config, out):
         checkpoint.atomic_write_text(os.path.join(out, "comparison.json"), json.dumps(
             {"before": config.compare_to, "after": out, "approaches": rows}, indent=2))
         print(text, end="")
+
+
+def status(out: str, per: int = 100) -> str:
+    """The progress of the study in ``out``, read from its config.json and checkpoints
+    (read-only: safe while the study runs, since checkpoints are replaced atomically).
+
+    Uses the study's recorded options (not the command's): meta-training batches done,
+    mean meta-episode score and K per ``per`` meta-episodes, runs scored per approach with
+    their mean ± SE, and whether the report is written.
+    """
+    import json
+
+    from experiments.report import mean_se
+
+    with open(os.path.join(out, "config.json")) as f:
+        record = json.load(f)
+    study = record["study"]
+    lines = [f"{out}: {study['env']} study ({study['preset']} preset), started "
+             f"{record.get('created', '?')} at commit {record.get('git_commit') or 'unknown'}"]
+    if "META" in study["approaches"]:
+        batch = study["meta"]["batch_size"]
+        path = os.path.join(out, TRAIN_CKPT)
+        saved = checkpoint.load(path) if os.path.exists(path) else {"next_batch": 0}
+        done = int(saved["next_batch"])
+        lines.append(f"train: {done}/{study['meta_episodes'] // batch} meta-batches "
+                     f"({done * batch} of {study['meta_episodes']} meta-episodes)")
+        if done:
+            records = dict(saved["records"])
+            score = np.asarray(records["score"], np.float64)
+            k = np.asarray(records["rollout_lengths"], np.float64).mean(axis=-1)
+            starts = range(0, len(score), per)
+            last = len(score) - starts[-1]
+            tail = f" (the last over {last})" if last < per else ""
+            lines.append(f"  mean score per {per} meta-episodes{tail}: "
+                         + ", ".join(f"{score[i:i + per].mean():.1f}" for i in starts))
+            lines.append(f"  mean K per {per} meta-episodes{tail}: "
+                         + ", ".join(f"{k[i:i + per].mean():.1f}" for i in starts))
+    path = os.path.join(out, EVAL_CKPT)
+    results = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+    for approach in study["approaches"]:
+        score = np.asarray(dict(results.get(approach, {})).get("score", []), np.float64)
+        line = f"evaluate {approach}: {len(score)}/{study['eval_runs']} runs"
+        if len(score):
+            line += " (mean {:.1f} ± {:.1f})".format(*mean_se(score))
+        lines.append(line)
+    written = os.path.exists(os.path.join(out, "results.md"))
+    lines.append("report: " + ("results.md written" if written else "not written yet"))
+    return "\n".join(lines)

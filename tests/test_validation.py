@@ -238,6 +238,32 @@ def test_compare_to_writes_the_comparison(tmp_path, capsys, monkeypatch):
     assert "after - before" in open(os.path.join(after, "comparison.md")).read()
 
 
+def test_status_reads_progress_without_the_lock(tmp_path, capsys, stages, live_pid):
+    """--stage status prints the recorded study's progress from its checkpoints, even
+    while another process holds the lock, and changes nothing; no study: exit 2."""
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "status"]) == 2
+    assert "no study in" in capsys.readouterr().err
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0  # records the study
+    checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {
+        "meta": {}, "next_batch": 1,
+        "records": {"score": np.array([-100.0, -150.0]),
+                    "rollout_lengths": np.array([[0, 2, 4], [2, 2, 2]])}})
+    checkpoint.save(os.path.join(out, study.EVAL_CKPT),
+                    {"results": {"K=0": {"score": np.array([-120.0, -140.0])}}})
+    _lock(out, live_pid)  # a study running now
+    before = sorted(os.listdir(out))
+    capsys.readouterr()
+    assert run.main(["--out", out, "--stage", "status"]) == 0
+    text = capsys.readouterr().out
+    assert "mountaincar study (smoke preset)" in text and "train: 1/2 meta-batches" in text
+    assert "mean score per 100 meta-episodes (the last over 2): -125.0" in text
+    assert "mean K per 100 meta-episodes (the last over 2): 2.0" in text
+    assert "evaluate K=0: 2/2 runs (mean -130.0 ± 10.0)" in text
+    assert "evaluate META: 0/2 runs" in text and "report: not written yet" in text
+    assert sorted(os.listdir(out)) == before and stages == [("report", os.getpid())]
+
+
 # ---------------------------------------------------------------- output path, no space
 
 
