@@ -69,3 +69,33 @@ def test_comparison_of_two_studies():
     text = report.comparison_markdown(rows, "runs/a", "runs/b")
     assert "| K=0 | 2 / 2 | -150.0 ± 50.0 | -100.0 ± 0.0 | +50.0 ± 50.0 | yes |" in text
     assert "| K=16 | 3 / 3 | -150.0 ± 0.0 | -150.0 ± 5.8 | +25.0 ± 10.0 | no |" in text
+
+
+def test_results_table_of_two_studies(tmp_path, capsys):
+    """tools.results_table: our row beside the paper's per env, n, budget, commit, date."""
+    import json
+
+    from tools import results_table
+
+    dirs = []
+    for env, steps in (("acrobot", 120_000), ("mountaincar", 150_000)):
+        d = tmp_path / env
+        d.mkdir()
+        (d / "results.json").write_text(json.dumps({
+            "env": env, "reported": "2026-12-20T10:00:00Z",
+            "summary": {"K=0": {"mean": -150.04, "se": 3.26}, "META": {"mean": -131.0, "se": 3.5}},
+            "paper": report.PAPER_TABLE[env],
+            "runs": {"K=0": {"score": [0.0] * 100}, "META": {"score": [0.0] * 100}}}))
+        (d / "config.json").write_text(json.dumps({
+            "study": {"dyna": {"total_steps": steps}, "meta_episodes": 2000},
+            "git_commit": "8a57725096503457e5fed54096537476e4259d08"}))
+        dirs.append(str(d))
+    assert results_table.main(dirs) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "| | K=0 | META |"
+    assert lines[2] == ("| Acrobot, ours (n = 100, 120k steps, 2000 meta-episodes; 8a57725, "
+                        "2026-12-20) | -150.0 ± 3.3 | -131.0 ± 3.5 |")
+    assert lines[3] == "| Acrobot, paper (n = 100, full protocol) | -151.3 ± 3.4 | -130.7 ± 3.5 |"
+    assert lines[4].startswith("| MountainCar, ours (n = 100, 150k steps")
+    assert results_table.main([str(tmp_path / "none")]) == 2
+    assert "results.json is missing" in capsys.readouterr().err
