@@ -35,6 +35,8 @@ class Transition:
 
 @struct.dataclass
 class BufferState:
+    """A ring buffer of packed transition rows (`pack` / `unpack`)."""
+
     data: jax.Array  # [capacity, 2 * obs_size + 3] float32 packed rows
     size: jax.Array  # int32 number of filled rows (<= capacity)
     position: jax.Array  # int32 next row to write

@@ -55,6 +55,8 @@ class DQNConfig:
 
 @struct.dataclass
 class DQNState:
+    """One agent: online and target Q-net parameters, Adam state, update count."""
+
     params: chex.ArrayTree
     target_params: chex.ArrayTree
     opt_state: chex.ArrayTree
@@ -116,6 +118,7 @@ def make_dqn(config: DQNConfig, obs_size: int, num_actions: int) -> DQN:
     optimizer = optax.adam(config.learning_rate)
 
     def init(key: jax.Array) -> DQNState:
+        """A fresh agent: network initialised from ``key``, target = online."""
         params = network.init(key, jnp.zeros((obs_size,), jnp.float32))
         return DQNState(
             params=params,
@@ -125,12 +128,16 @@ def make_dqn(config: DQNConfig, obs_size: int, num_actions: int) -> DQN:
         )
 
     def q_values(params, obs):
+        """Q-values ``[..., num_actions]`` of observations ``[..., obs_size]``."""
         return network.apply(params, obs)
 
     def act(params, key, obs, epsilon):
+        """An epsilon-greedy action (int32) for one observation ``[obs_size]``."""
         return epsilon_greedy(key, q_values(params, obs), epsilon)
 
     def loss(params, target_params, batch: Transition):
+        """Double-DQN loss (Huber or MSE, ``config.loss``) of a minibatch ``[B, ...]``:
+        the online net picks the next action, the target net values it."""
         chex.assert_rank(batch.obs, 2)
         q_all = q_values(params, batch.obs)  # [B, A]
         q = jnp.take_along_axis(q_all, batch.action[:, None], axis=1)[:, 0]

@@ -210,6 +210,8 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
     max_k = config.max_rollout_length
 
     def init(key, env_params) -> DynaState:
+        """A fresh run in the env of ``env_params``: reset env, new agent and model,
+        empty buffers, phase 0."""
         k_env, k_agent, k_model, k_run = jax.random.split(key, 4)
         obs, env_state = env.reset(k_env, env_params)
         obs = obs.astype(jnp.float32)

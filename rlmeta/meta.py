@@ -131,6 +131,8 @@ class MetaEpisodes:
 
 
 class MetaTrainer(NamedTuple):
+    """The metareasoner's pure functions (see `make_meta_trainer`)."""
+
     init: Callable  # (key) -> MetaState
     # (meta_state, keys [B], env_params, epsilon, learn: bool, may be traced) -> (meta_state, MetaEpisodes)
     play: Callable
@@ -152,6 +154,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
     reward_scale = 1.0 / (episode_limit * config.reward_scale)
 
     def init(key) -> MetaState:
+        """A fresh metareasoner: meta-DQN, empty meta-replay, no episodes played."""
         k_agent, k_run = jax.random.split(key)
         return MetaState(
             agent=dqn.init(k_agent),
@@ -259,6 +262,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         return meta, result
 
     def greedy_actions(params, obs):
+        """The greedy meta-actions (UP / DOWN / NOOP indices) for features ``[B, 5]``."""
         return jnp.argmax(dqn.q_values(params, obs), axis=-1)
 
     return MetaTrainer(init=init, play=play, greedy_rollout_lengths=greedy_actions, config=config)

@@ -117,6 +117,8 @@ class ModelConfig:
 
 @struct.dataclass
 class Normalizer:
+    """Mean and std of the buffer's observations and state deltas (set per training)."""
+
     obs_mean: jax.Array  # [obs_size]
     obs_std: jax.Array  # [obs_size]
     delta_mean: jax.Array  # [obs_size]
@@ -125,6 +127,8 @@ class Normalizer:
 
 @struct.dataclass
 class ModelState:
+    """The model's parameters, Adam state and the normaliser of its last training."""
+
     params: chex.ArrayTree  # {"delta": ..., "terminal": ..., "reward": ...}
     opt_state: chex.ArrayTree
     normalizer: Normalizer
@@ -132,6 +136,8 @@ class ModelState:
 
 @struct.dataclass
 class TrainInfo:
+    """What one early-stopped training did."""
+
     epochs: jax.Array  # int32 epochs kept (0: the first epoch already raised the loss)
     validation_loss: jax.Array  # validation loss of the kept model
     initial_validation_loss: jax.Array  # of the warm-started model on the new data
@@ -186,6 +192,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
     input_size = obs_size + num_actions
 
     def init(key):
+        """A fresh model (the three subnetworks from ``key``; identity normaliser)."""
         keys = dict(zip(nets, jax.random.split(key, len(nets))))
         dummy = jnp.zeros((input_size,), jnp.float32)
         params = {name: net.init(keys[name], dummy) for name, net in nets.items()}
@@ -206,11 +213,13 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         return delta, logit, reward
 
     def predict(state: ModelState, obs, action):
+        """``(next_obs, reward, terminal_logit)`` predicted for ``obs`` and ``action``."""
         n = state.normalizer
         delta, logit, reward = _heads(state.params, n, obs, action)
         return obs + n.delta_mean + n.delta_std * delta, reward, logit
 
     def per_sample_loss(params, normalizer, batch: Transition):
+        """Per transition: state MSE (standardised deltas) + terminal BCE + reward MSE."""
         delta, logit, reward = _heads(params, normalizer, batch.obs, batch.action)
         target = (batch.next_obs - batch.obs - normalizer.delta_mean) / normalizer.delta_std
         state_loss = jnp.mean((delta - target) ** 2, axis=-1)
@@ -219,6 +228,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         return state_loss + terminal_loss + reward_loss
 
     def loss(params, normalizer, batch):
+        """The minibatch's mean `per_sample_loss` (what training minimises)."""
         return jnp.mean(per_sample_loss(params, normalizer, batch))
 
     def update(params, opt_state, normalizer, batch: Transition):
@@ -321,6 +331,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         return ModelState(carry.params, carry.opt_state, context.normalizer), info
 
     def train(state: ModelState, buf: replay.BufferState, key):
+        """Warm-started, early-stopped training on the buffer's transitions (the rule in
+        the module docstring): ``(state, TrainInfo)``."""
         context, carry, initial_loss = _start(state, buf, key)
         carry = compaction.while_loop(_training, _epoch, context, carry, config.compaction)
         return _finish(context, carry, initial_loss)

@@ -47,6 +47,8 @@ class AcrobotParams:
 
 @struct.dataclass
 class AcrobotState:
+    """Joint angles and velocities of the two links, and the step count."""
+
     theta1: jax.Array
     theta2: jax.Array
     dtheta1: jax.Array

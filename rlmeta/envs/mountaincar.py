@@ -42,6 +42,8 @@ class MountainCarParams:
 
 @struct.dataclass
 class MountainCarState:
+    """The car's position and velocity, and the step count."""
+
     position: jax.Array
     velocity: jax.Array
     time: jax.Array  # int32 steps taken in this episode
