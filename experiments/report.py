@@ -7,7 +7,6 @@ import io
 import json
 import math
 import os
-import time
 
 import numpy as np
 
@@ -240,9 +239,7 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     summary = {a: dict(zip(("mean", "se"), mean_se(results[a]["score"]))) for a in approaches}
     stats = analysis(config.env, results, approaches)
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
-        "env": config.env, "preset": config.preset,
-        "reported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "summary": summary, "analysis": stats,
+        "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
         "paper": PAPER_TABLE[config.env],
         "runs": {a: _jsonable(results[a]) for a in approaches},
         "meta_training": _jsonable(train_records) if train_records else None,

@@ -82,19 +82,20 @@ def test_results_table_of_two_studies(tmp_path, capsys):
         d = tmp_path / env
         d.mkdir()
         (d / "results.json").write_text(json.dumps({
-            "env": env, "reported": "2026-12-20T10:00:00Z",
+            "env": env,
             "summary": {"K=0": {"mean": -150.04, "se": 3.26}, "META": {"mean": -131.0, "se": 3.5}},
             "paper": report.PAPER_TABLE[env],
             "runs": {"K=0": {"score": [0.0] * 100}, "META": {"score": [0.0] * 100}}}))
         (d / "config.json").write_text(json.dumps({
             "study": {"dyna": {"total_steps": steps}, "meta_episodes": 2000},
-            "git_commit": "8a57725096503457e5fed54096537476e4259d08"}))
+            "git_commit": "8a57725096503457e5fed54096537476e4259d08",
+            "created": "2026-12-13T23:11:06Z"}))
         dirs.append(str(d))
     assert results_table.main(dirs) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "| | K=0 | META |"
     assert lines[2] == ("| Acrobot, ours (n = 100, 120k steps, 2000 meta-episodes; 8a57725, "
-                        "2026-12-20) | -150.0 ± 3.3 | -131.0 ± 3.5 |")
+                        "started 2026-12-13) | -150.0 ± 3.3 | -131.0 ± 3.5 |")
     assert lines[3] == "| Acrobot, paper (n = 100, full protocol) | -151.3 ± 3.4 | -130.7 ± 3.5 |"
     assert lines[4].startswith("| MountainCar, ours (n = 100, 150k steps")
     assert results_table.main([str(tmp_path / "none")]) == 2

@@ -5,7 +5,7 @@
 
 Reads each study directory's ``results.json`` (written by the study's report stage) and
 ``config.json`` (its recorded options and commit): per env a row of ours (mean ± SE per
-approach; n, real-step budget, meta-episodes, commit and date of the study) and the
+approach; n, real-step budget, meta-episodes, the study's commit and start date) and the
 paper's row, in the order given. Prints to stdout; nothing is recomputed.
 """
 
@@ -42,13 +42,13 @@ def table(directories: list[str]) -> str:
         study, env = record["study"], ENV_NAMES.get(results["env"], results["env"])
         runs = {len(v["score"]) for v in results["runs"].values()}
         commit = (record.get("git_commit") or "unknown")[:7]
-        date = (results.get("reported") or record.get("created") or "")[:10]
+        date = (record.get("created") or "?")[:10]
         ours = [("{:.1f} ± {:.1f}".format(results["summary"][a]["mean"],
                                           results["summary"][a]["se"])
                  if a in results["summary"] else "-") for a in approaches]
         label = (f"{env}, ours (n = {', '.join(map(str, sorted(runs)))}, "
                  f"{study['dyna']['total_steps'] // 1000}k steps, "
-                 f"{study['meta_episodes']} meta-episodes; {commit}, {date})")
+                 f"{study['meta_episodes']} meta-episodes; {commit}, started {date})")
         lines.append(f"| {label} | " + " | ".join(ours) + " |")
         paper = [("{} ± {}".format(*results["paper"][a]) if a in results["paper"] else "-")
                  for a in approaches]
