@@ -42,9 +42,10 @@ def decision_program(dyna, mesh):
     """``(step, final)``: ``step(state, k) -> (state, phase_stats)``, one decision's work,
     jitted and sharded; ``final`` the last planning of an old-API run (else None)."""
     if hasattr(dyna, "phase"):
-        def decision(state, k):
-            state, stats = dyna.phase(state)
-            state, _ = dyna.plan(state, k)
+        work = harness.decision(dyna)
+
+        def decision(state, k):  # keeps the phase's statistics, as run_phase returns
+            state, (stats, _) = work(state, k)
             return state, stats
         final = None
     else:  # before the phase/plan split: run_phase plans with the previous K first

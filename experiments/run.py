@@ -10,8 +10,8 @@ batches of B inner runs), ``evaluate`` (each approach: 100 inner runs on ``paper
 ``report`` (table, CSV/JSON, figures); ``all`` runs them in order; ``status`` prints how
 far the study in ``--out`` is. Each stage checkpoints after every batch (atomic write)
 and rerunning the same command resumes where it stopped, with exactly the results of an
-uninterrupted run. A preset is only a
-set of defaults: every field can be overridden (``--dyna.total-steps 30000``).
+uninterrupted run. A preset is only a set of defaults: every field can be overridden
+(``--dyna.total-steps 30000``).
 
 Every option is range-checked before anything is written (exit 2). One process at a
 time works on a results directory (``<out>/.lock``), and a study is resumed only under

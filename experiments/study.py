@@ -213,8 +213,6 @@ def status(out: str, per: int = 100) -> str:
     mean meta-episode score and K per ``per`` meta-episodes, runs scored per approach with
     their mean ± SE, and whether the report is written.
     """
-    import json
-
     from experiments.report import mean_se
 
     with open(os.path.join(out, "config.json")) as f:
