@@ -14,7 +14,7 @@ import os
 from importlib import metadata
 
 SOURCE_DIRS = ("rlmeta", "experiments")
-EXCLUDED = ("experiments/report.py",)
+EXCLUDED = ("experiments/report.py", "experiments/ablation_report.py")
 VERSIONED = ("jax", "jaxlib")
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

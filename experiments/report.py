@@ -228,6 +228,58 @@ def figures(env: str, results: dict, train_records, out: str,
     return written
 
 
+HORIZONS = (1, 2, 4, 8, 16, 32)  # rlmeta.diagnostics.HORIZONS (no jax import here)
+
+
+def has_diagnostics(records: dict) -> bool:
+    """Whether a cell's records carry the model diagnostics (studies before issue 24 do not)."""
+    return "stats.kstep_state_error_1" in records
+
+
+def _nanmean(x, axis=0):
+    import warnings
+
+    with warnings.catch_warnings():  # an all-NaN column (undefined precision) stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(np.asarray(x, np.float64), axis=axis)
+
+
+def kstep_errors(records: dict) -> np.ndarray:
+    """``[runs, phases, len(HORIZONS)]`` open-loop k-step state errors of a cell."""
+    return np.stack([np.asarray(records[f"stats.kstep_state_error_{k}"], np.float64)
+                     for k in HORIZONS], axis=-1)
+
+
+def diagnostics_figure(records: dict, title: str, out: str, name: str) -> str:
+    """The model diagnostics of one cell's runs (mean over runs): the k-step state error
+    against k, one line per phase; the rollouts' terminal recall and precision per phase."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    errors = _nanmean(kstep_errors(records))  # [phases, H]
+    phases = np.arange(1, errors.shape[0] + 1)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    colours = plt.cm.viridis(np.linspace(0, 1, len(phases)))
+    for p, colour in zip(range(len(phases)), colours):
+        left.plot(HORIZONS, errors[p], marker=".", color=colour, label=f"phase {p + 1}")
+    left.set(xscale="log", yscale="log", xlabel="k (open-loop model steps)",
+             ylabel="standardised state RMS error", title="k-step error along real sequences")
+    left.set_xticks(HORIZONS, [str(k) for k in HORIZONS])
+    left.legend(fontsize=6, ncol=2)
+    for field, style in (("recall", "-"), ("precision", "--")):
+        right.plot(phases, _nanmean(records[f"stats.terminal_{field}"]), style, marker=".",
+                   label=field)
+    right.plot(phases, _nanmean(records["stats.terminal_predicted_rate"]), ":", label="predicted rate")
+    right.plot(phases, _nanmean(records["stats.terminal_true_rate"]), ":", label="true rate")
+    right.set(xlabel="phase", ylabel="on D's validation rows", ylim=(-0.02, 1.02),
+              title="rollouts' terminal rule")
+    right.legend(fontsize=8)
+    fig.suptitle(title)
+    return _save(fig, out, name)
+
+
 def _jsonable(records: dict) -> dict:
     return {k: np.asarray(v).tolist() for k, v in records.items()}
 
@@ -265,6 +317,14 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     atomic_write_text(os.path.join(out, "phases.csv"), rows.getvalue())
     pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out,
                    config.dyna.max_rollout_length)
+    # The model diagnostics of the approach that plans the most (META where scored).
+    with_diagnostics = [a for a in approaches if has_diagnostics(results[a])]
+    if with_diagnostics:
+        shown = "META" if "META" in with_diagnostics else max(
+            with_diagnostics, key=lambda a: float(np.mean(results[a]["rollout_lengths"])))
+        pngs.append(diagnostics_figure(
+            results[shown], f"{config.env} (paper-test): model diagnostics, {shown} runs",
+            out, "model_diagnostics.png"))
     d = config.dyna
     md = (f"# {config.env}: {config.preset} preset\n\nFinal greedy evaluation on "
           f"`paper-test` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "

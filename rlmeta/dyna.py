@@ -20,6 +20,16 @@ under `vmap`. Pass K unbatched (``in_axes=None``) when every run uses the same K
 planning `lax.cond` stays a real branch and a K = 0 batch skips the synthetic work.
 K is clipped to ``[0, config.max_rollout_length]``, the one cap on K (schedules, the
 meta-MDP and the report take it from the config); `PlanStats` records the K used.
+
+Model fidelity (issue 24; docs/protocol.md): every model step of a rollout, in planning,
+in the model-error statistics and in the k-step diagnostics alike, goes through
+``model_step``: the model's prediction, projected onto the env's declared observation
+structure if ``project_observations`` (`rlmeta.envs.structure`), and ended by the env's
+own goal test on the predicted observation if ``known_termination`` (a deviation from the
+paper: an upper bound, as MBPO's and MOPO's known termination functions), else by the
+terminal head (`rlmeta.model`). At every phase end `PhaseStats` carries the model's
+diagnostics (`rlmeta.diagnostics`), and `PlanStats` how the synthetic rollouts ended
+and how far the raw predictions left the observation space.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from flax import struct
 
 from rlmeta import buffer as replay
 from rlmeta import config_checks as cc
+from rlmeta import diagnostics as diag
 from rlmeta import episodes
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
@@ -47,8 +58,9 @@ from rlmeta.dqn import (
     make_dqn,
 )
 from rlmeta.envs.core import Environment, autoreset_draws, step_autoreset_presampled
+from rlmeta.envs.structure import off_space, project
 from rlmeta.episodes import EpisodeLog
-from rlmeta.model import Model, ModelConfig, ModelState, make_model
+from rlmeta.model import VALIDATION_EVERY, Model, ModelConfig, ModelState, make_model
 
 PAPER_TOTAL_STEPS = {"mountaincar": 150_000, "acrobot": 120_000}
 
@@ -72,6 +84,14 @@ class DynaConfig:
       curve_eval_episodes: greedy episodes of the learning-curve evaluation at every
         phase end (0 disables it).
       final_eval_episodes: greedy episodes of the final evaluation (the run's score).
+      project_observations: project every predicted observation that feeds a rollout onto
+        the env's declared observation structure (unit-circle pairs, bounds, walls).
+      known_termination: end rollouts by the env's own goal test on the predicted
+        observation instead of the terminal head (a deviation from the paper: an upper
+        bound, not a candidate default).
+      diagnostics: compute the model diagnostics at every phase end (`PhaseStats`; NaN
+        when off). They change no result: they only read the run.
+      diagnostic_sequences: real sequences of D the k-step errors average over.
     """
 
     total_steps: int = 150_000
@@ -87,6 +107,10 @@ class DynaConfig:
     max_episodes_per_phase: int = 256
     curve_eval_episodes: int = 10
     final_eval_episodes: int = 100
+    project_observations: bool = False
+    known_termination: bool = False
+    diagnostics: bool = True
+    diagnostic_sequences: int = 256
 
     def __post_init__(self):
         cc.check_count("dyna.total_steps", self.total_steps)
@@ -104,6 +128,9 @@ class DynaConfig:
         cc.check_count("dyna.max_episodes_per_phase", self.max_episodes_per_phase)
         cc.check_count("dyna.curve_eval_episodes", self.curve_eval_episodes, 0)
         cc.check_count("dyna.final_eval_episodes", self.final_eval_episodes)
+        cc.check_count("dyna.diagnostic_sequences", self.diagnostic_sequences)
+        for name in ("project_observations", "known_termination", "diagnostics"):
+            cc.check_choice(f"dyna.{name}", getattr(self, name), (False, True))
 
     @property
     def num_phases(self) -> int:
@@ -157,6 +184,34 @@ class PhaseStats:
     # bool: every loss of the phase's updates, the agent's and the model's parameters and
     # the model's validation loss are finite (False: the run diverged)
     finite: jax.Array
+    # ---- model diagnostics (`rlmeta.diagnostics`; NaN with ``diagnostics`` off) ----
+    # The rollouts' terminal rule (terminal head, or known termination) on D's
+    # validation rows, beside the rows' true terminal rate.
+    terminal_precision: jax.Array
+    terminal_recall: jax.Array
+    terminal_predicted_rate: jax.Array
+    terminal_true_rate: jax.Array
+    terminal_threshold: jax.Array  # the terminal head's threshold (a logit; 0: p = 0.5)
+    # One-step errors on D's validation rows: standardised state RMS, |reward error|,
+    # and how far the raw predictions leave the observation space.
+    one_step_state_error: jax.Array
+    one_step_reward_error: jax.Array
+    one_step_unit_circle_error: jax.Array
+    one_step_out_of_bounds: jax.Array  # fraction of predictions outside bounds or walls
+    # Open-loop k-step standardised state error along real sequences of D.
+    kstep_state_error_1: jax.Array
+    kstep_state_error_2: jax.Array
+    kstep_state_error_4: jax.Array
+    kstep_state_error_8: jax.Array
+    kstep_state_error_16: jax.Array
+    kstep_state_error_32: jax.Array
+    # Unit-circle error of the raw k-step predictions (0 for envs without angle pairs).
+    kstep_unit_circle_error_1: jax.Array
+    kstep_unit_circle_error_2: jax.Array
+    kstep_unit_circle_error_4: jax.Array
+    kstep_unit_circle_error_8: jax.Array
+    kstep_unit_circle_error_16: jax.Array
+    kstep_unit_circle_error_32: jax.Array
 
 
 @struct.dataclass
@@ -165,6 +220,14 @@ class PlanStats:
 
     rollout_length: jax.Array  # int32 K used: clipped to the cap, 0 before any phase
     synthetic_updates: jax.Array  # int32 gradient updates from D' (P, or 0 if no planning)
+    # How the rollouts ended: a predicted terminal, or K steps (the one cut off by the
+    # end of the P steps counts in neither); 0 without planning.
+    ended_terminal: jax.Array  # int32
+    ended_length: jax.Array  # int32
+    # Raw (unprojected) predictions of the P steps: mean unit-circle error and fraction
+    # outside the observation space's bounds or walls (NaN without planning).
+    unit_circle_error: jax.Array
+    out_of_bounds: jax.Array
 
 
 class PhaseKeys(NamedTuple):
@@ -197,6 +260,15 @@ class Dyna(NamedTuple):
     env: Environment
 
 
+# The `PhaseStats` fields that `make_dyna`'s model diagnostics fill.
+DIAGNOSTIC_FIELDS = frozenset(
+    ["terminal_precision", "terminal_recall", "terminal_predicted_rate", "terminal_true_rate",
+     "terminal_threshold", "one_step_state_error", "one_step_reward_error",
+     "one_step_unit_circle_error", "one_step_out_of_bounds"]
+    + [f"kstep_state_error_{k}" for k in diag.HORIZONS]
+    + [f"kstep_unit_circle_error_{k}" for k in diag.HORIZONS])
+
+
 def _all_finite(tree_) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree_)]))
 
@@ -208,6 +280,38 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
     model = make_model(config.model, obs_size, num_actions)
     P = config.phase_steps
     max_k = config.max_rollout_length
+    structure = env.observation_structure
+    if config.project_observations and structure is None:
+        raise ValueError(f"dyna.project_observations: env {env.name!r} declares no "
+                         "observation structure to project onto")
+    if config.known_termination and env.is_terminal_observation is None:
+        raise ValueError(f"dyna.known_termination: env {env.name!r} declares no goal test "
+                         "on observations")
+
+    def model_step(model_state: ModelState, env_params, obs, action):
+        """One model step of a rollout: ``(next_obs, reward, terminal, raw_next_obs)``.
+
+        ``next_obs`` is the prediction, projected onto the observation structure if
+        ``config.project_observations``; ``terminal`` is the env's goal test on it if
+        ``config.known_termination``, else the terminal head's decision. Works on one
+        observation ``[n]`` or a batch ``[m, n]``.
+        """
+        raw, reward, logit = model.predict(model_state, obs, action)
+        next_obs = project(structure, raw, env_params) if config.project_observations else raw
+        if config.known_termination:
+            terminal = env.is_terminal_observation(next_obs, env_params)
+        else:
+            terminal = model.terminal(model_state, logit)
+        return next_obs, reward, terminal, raw
+
+    def raw_off_space(raw, env_params):
+        """(unit-circle error, out of bounds as float) of raw predictions; zeros where the
+        env declares no structure."""
+        if structure is None:
+            zero = jnp.zeros(raw.shape[:-1], jnp.float32)
+            return zero, zero
+        off = off_space(structure, raw, env_params)
+        return off.unit_circle_error, off.out_of_bounds.astype(jnp.float32)
 
     def init(key, env_params) -> DynaState:
         """A fresh run in the env of ``env_params``: reset env, new agent and model,
@@ -257,47 +361,62 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
             batch_rows = replay.indices_for_size(k_sample, config.dqn.batch_size, index + 1)
             return start_row, exploration_draws(k_act, num_actions), batch_rows
 
+        # [4] float32 rollouts ended by a terminal / by K, sums of the raw predictions'
+        # unit-circle error and out-of-bounds flags over the P steps
+        no_ends = jnp.zeros((4,), jnp.float32)
+
         def rollouts(operand):
-            agent, synthetic = operand
+            agent, synthetic, _ = operand
 
             def body(carry, draws):
-                agent, synthetic, obs, steps_in_rollout = carry
+                agent, synthetic, obs, steps_in_rollout, ends = carry
                 start_row, explore, batch_rows = draws
                 start_obs = jax.lax.dynamic_slice_in_dim(real.data[start_row], 0, obs_size)
                 obs = jnp.where(steps_in_rollout == 0, start_obs, obs)
                 action = epsilon_greedy_from_draws(
                     explore, dqn.q_values(agent.params, obs), config.rollout_epsilon
                 )
-                next_obs, reward, logit = model.predict(model_state, obs, action)
-                terminal = logit > 0.0
+                next_obs, reward, terminal, raw = model_step(
+                    model_state, state.env_params, obs, action)
                 synthetic = replay.add(
                     synthetic, Transition(obs, action, reward, next_obs, terminal)
                 )
                 batch = replay.unpack(jnp.take(synthetic.data, batch_rows, axis=0), obs_size)
                 agent, _ = dqn.update(agent, batch)
                 steps_in_rollout = steps_in_rollout + 1
-                restart = jnp.logical_or(steps_in_rollout >= k, terminal)
+                full = steps_in_rollout >= k
+                restart = jnp.logical_or(full, terminal)
                 steps_in_rollout = jnp.where(restart, 0, steps_in_rollout)
-                return (agent, synthetic, next_obs, steps_in_rollout), None
+                circle, outside = raw_off_space(raw, state.env_params)
+                ends = ends + jnp.stack([terminal.astype(jnp.float32),
+                                         jnp.logical_and(full, ~terminal).astype(jnp.float32),
+                                         circle, outside])
+                return (agent, synthetic, next_obs, steps_in_rollout, ends), None
 
             empty = replay.clear(synthetic)
-            carry = (agent, empty, jnp.zeros((obs_size,), jnp.float32), jnp.zeros((), jnp.int32))
+            carry = (agent, empty, jnp.zeros((obs_size,), jnp.float32),
+                     jnp.zeros((), jnp.int32), no_ends)
             draws = jax.vmap(step_draws)(jax.random.split(plan_key, P), jnp.arange(P))
-            (new_agent, synthetic, _, _), _ = jax.lax.scan(body, carry, draws)
+            (new_agent, synthetic, _, _, ends), _ = jax.lax.scan(body, carry, draws)
             # No model yet (per run): discard what the untrained model's rollouts did.
             # Masking once here rather than in each of the P updates gives the same
             # result where there is a model (up to rounding) and saves ~30 selects per
             # step (planning 1.11x under vmap: benchmarks/README.md at commit 9f45cf6).
             return (tree.select(has_model, new_agent, agent),
-                    tree.select(has_model, synthetic, empty))
+                    tree.select(has_model, synthetic, empty),
+                    jnp.where(has_model, ends, no_ends))
 
-        agent, synthetic = jax.lax.cond(
-            k > 0, rollouts, lambda operand: operand, (state.agent, state.synthetic)
+        agent, synthetic, ends = jax.lax.cond(
+            k > 0, rollouts, lambda operand: operand, (state.agent, state.synthetic, no_ends)
         )
         state = state.replace(agent=agent, synthetic=synthetic, key=key)
         active = jnp.logical_and(k > 0, has_model)
         stats = PlanStats(rollout_length=jnp.where(has_model, k, 0).astype(jnp.int32),
-                          synthetic_updates=jnp.where(active, P, 0).astype(jnp.int32))
+                          synthetic_updates=jnp.where(active, P, 0).astype(jnp.int32),
+                          ended_terminal=ends[0].astype(jnp.int32),
+                          ended_length=ends[1].astype(jnp.int32),
+                          unit_circle_error=jnp.where(active, ends[2] / P, jnp.nan),
+                          out_of_bounds=jnp.where(active, ends[3] / P, jnp.nan))
         return state, stats
 
     # ---- acting: P real steps, one update from D after each ------------------------
@@ -356,11 +475,68 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
             action = jax.vmap(dqn.act, in_axes=(None, 0, 0, None))(
                 state.agent.params, jax.random.split(step_key, m), obs, config.rollout_epsilon
             )
-            next_obs, reward, logit = model.predict(state.model, obs, action)
-            return next_obs, reward, logit > 0.0
+            next_obs, reward, terminal, _ = model_step(state.model, state.env_params, obs, action)
+            return next_obs, reward, terminal
 
         return episodes.model_errors(state.episodes, rollout_step, key,
                                      state.env_params.max_steps_in_episode)
+
+    def model_diagnostics(state: DynaState) -> dict:
+        """The `PhaseStats` diagnostics fields of the run's current model on its D."""
+        names = [f for f in PhaseStats.__dataclass_fields__ if f in DIAGNOSTIC_FIELDS]
+        if not config.diagnostics:
+            return {name: jnp.float32(jnp.nan) for name in names}
+        model_state, real, params = state.model, state.real, state.env_params
+        scale = model_state.normalizer.obs_std
+        num_val = real.size // VALIDATION_EVERY
+        chunk = config.model.validation_chunk
+
+        def chunk_sums(c, sums):
+            # Validation rows c * chunk ... (c + 1) * chunk - 1 of D.
+            j = c * chunk + jnp.arange(chunk)
+            rows = replay.unpack(jnp.take(real.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1,
+                                          axis=0, mode="clip"), obs_size)
+            valid = j < num_val
+            next_obs, reward, terminal, raw = model_step(model_state, params, rows.obs,
+                                                         rows.action)
+            counts = diag.confusion_counts(terminal, rows.terminated > 0, valid)
+            circle, outside = raw_off_space(raw, params)
+
+            def total(x):
+                return jnp.sum(jnp.where(valid, x, 0.0))
+
+            return sums + jnp.concatenate([counts.astype(jnp.float32), jnp.stack([
+                total(diag.state_error(next_obs, rows.next_obs, scale)),
+                total(jnp.abs(reward - rows.reward)), total(circle), total(outside)])])
+
+        num_chunks = (num_val + chunk - 1) // chunk
+        sums = jax.lax.fori_loop(0, num_chunks, chunk_sums, jnp.zeros((8,), jnp.float32))
+        terminal = diag.terminal_metrics(sums[:4])
+        rows_seen = jnp.where(num_val > 0, num_val.astype(jnp.float32), jnp.nan)
+        one_step = sums[4:] / rows_seen
+
+        # k-step: sequences from validation rows spread over D, fed the real actions.
+        horizon = max(diag.HORIZONS)
+        starts = (diag.spread_indices(num_val, config.diagnostic_sequences) * VALIDATION_EVERY
+                  + VALIDATION_EVERY - 1)
+        index = starts[:, None] + jnp.arange(horizon)[None, :]  # [M, H]
+        seq = replay.unpack(jnp.take(real.data, index, axis=0, mode="clip"), obs_size)
+        lengths = diag.sequence_lengths(seq, jnp.logical_and(index < real.size, num_val > 0))
+        predicted, raw = diag.open_loop(
+            lambda obs, action: model_step(model_state, params, obs, action)[::3],
+            seq.obs[:, 0], seq.action)
+        kstep = diag.at_horizons(diag.state_error(predicted, seq.next_obs, scale), lengths)
+        kstep_circle = diag.at_horizons(raw_off_space(raw, params)[0], lengths)
+        out = {"terminal_precision": terminal.precision, "terminal_recall": terminal.recall,
+               "terminal_predicted_rate": terminal.predicted_rate,
+               "terminal_true_rate": terminal.true_rate,
+               "terminal_threshold": model_state.terminal_threshold,
+               "one_step_state_error": one_step[0], "one_step_reward_error": one_step[1],
+               "one_step_unit_circle_error": one_step[2], "one_step_out_of_bounds": one_step[3]}
+        for i, k in enumerate(diag.HORIZONS):
+            out[f"kstep_state_error_{k}"] = kstep[i]
+            out[f"kstep_unit_circle_error_{k}"] = kstep_circle[i]
+        return {name: jnp.asarray(out[name], jnp.float32) for name in names}
 
     def evaluate(state: DynaState, key, num_episodes: int):
         """Mean return of ``num_episodes`` greedy (epsilon = 0) episodes in the run's env.
@@ -419,6 +595,7 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
             model_validation_loss=info.validation_loss,
             real_updates=state.agent.num_updates - updates_before,
             finite=finite,
+            **model_diagnostics(state),
         )
         return state, stats
 

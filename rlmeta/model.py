@@ -20,6 +20,13 @@ Choices SPEC leaves open (also in docs/protocol.md):
   (sum of the three losses) is higher than the previous epoch's (the first epoch is
   compared with the warm-started model's loss) and keeps the model from before that
   epoch; at most ``max_epochs`` epochs.
+- Terminal head (``ModelConfig.terminal_loss``, ``terminal_threshold``): plain BCE and a
+  fixed threshold of probability 0.5 are the paper's; goal steps are rare (a few per
+  thousand rows), so the plain head misses many. ``"balanced"`` weights the positives'
+  BCE by #negatives / #positives of D (recomputed at each training, like the
+  normaliser); ``"f1"`` sets the threshold, after early stopping, to the one of
+  `THRESHOLD_GRID` that maximises F1 on D's validation rows (0.5 where they hold no
+  positive).
 - Under `jax.vmap`, the early-stopping loop is `rlmeta.compaction.while_loop`: each
   epoch runs only on the runs still training, 4 lanes at a time (or on the whole batch
   while more than 3/4 of it is training), instead of every run stepping until the
@@ -29,7 +36,7 @@ Choices SPEC leaves open (also in docs/protocol.md):
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import Callable, Literal, NamedTuple
 
 import chex
 import jax
@@ -60,6 +67,10 @@ def _primes_above(start: int, count: int) -> list[int]:
 
 # Multipliers of the per-epoch affine bijections: primes > any set size, hence coprime.
 _PRIMES = _primes_above(_AFFINE_LIMIT, 64)
+
+# Candidate decision thresholds of the terminal head, as logits: probabilities from ~0.01
+# to ~0.99, 0.2 apart in logit space (0.0, i.e. probability 0.5, among them).
+THRESHOLD_GRID = tuple(round(0.2 * i, 1) for i in range(-23, 24))
 
 
 def _affine_draws(key, n):
@@ -96,6 +107,11 @@ class ModelConfig:
       validation_chunk: rows per step of the validation pass (memory/speed only).
       compaction: how training batches under `jax.vmap` (speed only; see
         `rlmeta.compaction`).
+      terminal_loss: the terminal head's loss: ``"bce"`` (the paper's) or
+        ``"balanced"`` (positives weighted by #negatives / #positives of D).
+      terminal_threshold: the terminal head's decision threshold: ``"fixed"``
+        (probability 0.5, the paper's) or ``"f1"`` (the F1-maximising one on D's
+        validation rows, chosen after each training).
     """
 
     delta_hidden: tuple[int, ...] = (32, 16)
@@ -106,6 +122,8 @@ class ModelConfig:
     max_epochs: int = 30
     validation_chunk: int = 1000
     compaction: CompactionConfig = CompactionConfig()
+    terminal_loss: Literal["bce", "balanced"] = "bce"
+    terminal_threshold: Literal["fixed", "f1"] = "fixed"
 
     def __post_init__(self):
         for name in ("delta_hidden", "terminal_hidden", "reward_hidden"):
@@ -113,6 +131,8 @@ class ModelConfig:
         cc.check_positive("model.learning_rate", self.learning_rate)
         for name in ("batch_size", "max_epochs", "validation_chunk"):
             cc.check_count(f"model.{name}", getattr(self, name))
+        cc.check_choice("model.terminal_loss", self.terminal_loss, ("bce", "balanced"))
+        cc.check_choice("model.terminal_threshold", self.terminal_threshold, ("fixed", "f1"))
 
 
 @struct.dataclass
@@ -127,11 +147,14 @@ class Normalizer:
 
 @struct.dataclass
 class ModelState:
-    """The model's parameters, Adam state and the normaliser of its last training."""
+    """The model's parameters, Adam state, the normaliser of its last training and the
+    terminal head's decision threshold."""
 
     params: chex.ArrayTree  # {"delta": ..., "terminal": ..., "reward": ...}
     opt_state: chex.ArrayTree
     normalizer: Normalizer
+    # [] logit above which a transition is predicted terminal (0.0: probability 0.5)
+    terminal_threshold: jax.Array
 
 
 @struct.dataclass
@@ -150,6 +173,7 @@ class _TrainContext(NamedTuple):
     num_train: jax.Array  # int32 training transitions
     num_val: jax.Array  # int32 validation transitions
     normalizer: Normalizer
+    terminal_weight: jax.Array  # [] BCE weight of positive (terminal) rows
     order: jax.Array  # [train_capacity] int32 random order of the training ordinals
 
 
@@ -169,11 +193,14 @@ class Model(NamedTuple):
 
     init: Callable  # (key) -> ModelState
     predict: Callable  # (state, obs [..., n], action [...]) -> (next_obs, reward, terminal_logit)
-    loss: Callable  # (params, normalizer, batch Transition [B, ...]) -> scalar
-    # (params, opt_state, normalizer, batch Transition [B, ...]) -> (params, opt_state): one
-    # minibatch step of training
+    terminal: Callable  # (state, terminal_logit [...]) -> bool [...]: predicted terminal
+    # (params, normalizer, batch Transition [B, ...], terminal_weight=1) -> scalar
+    loss: Callable
+    # (params, opt_state, normalizer, batch Transition [B, ...], terminal_weight=1) ->
+    # (params, opt_state): one minibatch step of training
     update: Callable
     train: Callable  # (state, buffer BufferState, key) -> (state, TrainInfo)
+    validation_rows: Callable  # (buffer, num_rows) -> (Transition [num_rows, ...], valid)
 
 
 def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
@@ -197,7 +224,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         dummy = jnp.zeros((input_size,), jnp.float32)
         params = {name: net.init(keys[name], dummy) for name, net in nets.items()}
         ones, zeros = jnp.ones((obs_size,)), jnp.zeros((obs_size,))
-        return ModelState(params, optimizer.init(params), Normalizer(zeros, ones, zeros, ones))
+        return ModelState(params, optimizer.init(params), Normalizer(zeros, ones, zeros, ones),
+                          jnp.zeros((), jnp.float32))
 
     def _heads(params, normalizer, obs, action):
         x = jnp.concatenate(
@@ -218,22 +246,29 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         delta, logit, reward = _heads(state.params, n, obs, action)
         return obs + n.delta_mean + n.delta_std * delta, reward, logit
 
-    def per_sample_loss(params, normalizer, batch: Transition):
-        """Per transition: state MSE (standardised deltas) + terminal BCE + reward MSE."""
+    def terminal(state: ModelState, logit):
+        """Whether the terminal head's ``logit`` predicts a terminal (above the threshold)."""
+        return logit > state.terminal_threshold
+
+    def per_sample_loss(params, normalizer, batch: Transition, terminal_weight=1.0):
+        """Per transition: state MSE (standardised deltas) + terminal BCE (positives
+        weighted by ``terminal_weight``) + reward MSE."""
         delta, logit, reward = _heads(params, normalizer, batch.obs, batch.action)
         target = (batch.next_obs - batch.obs - normalizer.delta_mean) / normalizer.delta_std
         state_loss = jnp.mean((delta - target) ** 2, axis=-1)
         terminal_loss = optax.sigmoid_binary_cross_entropy(logit, batch.terminated)
+        if config.terminal_loss == "balanced":  # static: "bce" keeps the paper's bits
+            terminal_loss = terminal_loss * jnp.where(batch.terminated > 0, terminal_weight, 1.0)
         reward_loss = (reward - batch.reward) ** 2
         return state_loss + terminal_loss + reward_loss
 
-    def loss(params, normalizer, batch):
+    def loss(params, normalizer, batch, terminal_weight=1.0):
         """The minibatch's mean `per_sample_loss` (what training minimises)."""
-        return jnp.mean(per_sample_loss(params, normalizer, batch))
+        return jnp.mean(per_sample_loss(params, normalizer, batch, terminal_weight))
 
-    def update(params, opt_state, normalizer, batch: Transition):
+    def update(params, opt_state, normalizer, batch: Transition, terminal_weight=1.0):
         """One Adam step on the minibatch's mean loss: ``(params, opt_state)``."""
-        grads = jax.grad(loss)(params, normalizer, batch)
+        grads = jax.grad(loss)(params, normalizer, batch, terminal_weight)
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state
 
@@ -251,6 +286,25 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         delta_mean, delta_std = moments(rows.next_obs - rows.obs)
         return Normalizer(obs_mean, obs_std, delta_mean, delta_std)
 
+    def _terminal_weight(buf: replay.BufferState):
+        """#negatives / #positives of D's rows (1 without positives): the balanced BCE's
+        weight of a positive."""
+        if config.terminal_loss != "balanced":
+            return jnp.ones((), jnp.float32)
+        rows = replay.unpack(buf.data, obs_size)
+        valid = jnp.arange(buf.data.shape[0]) < buf.size
+        positives = jnp.sum(jnp.where(valid, rows.terminated > 0, False)).astype(jnp.float32)
+        negatives = buf.size.astype(jnp.float32) - positives
+        return jnp.where(positives > 0, negatives / jnp.maximum(positives, 1.0), 1.0)
+
+    def validation_rows(buf: replay.BufferState, num_rows: int):
+        """The first ``num_rows`` validation rows of D (static count): ``(Transition
+        [num_rows, ...], valid [num_rows])``, ``valid`` False past D's validation rows."""
+        j = jnp.arange(num_rows)
+        rows = jnp.take(buf.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
+                        mode="clip")
+        return replay.unpack(rows, obs_size), j < buf.size // VALIDATION_EVERY
+
     # ---- training, split into per-run pieces so that a batched rule can reuse them ----
 
     def _start(state: ModelState, buf: replay.BufferState, key):
@@ -267,7 +321,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         scores = jax.random.uniform(perm_key, (train_capacity,))
         scores = jnp.where(jnp.arange(train_capacity) < num_train, scores, 2.0)
         order = jnp.argsort(scores)  # first num_train entries: a random permutation
-        context = _TrainContext(buf.data, num_train, num_val, _normalizer(buf), order)
+        context = _TrainContext(buf.data, num_train, num_val, _normalizer(buf),
+                                _terminal_weight(buf), order)
         initial_loss = _validation_loss(context, state.params)
         carry = _TrainCarry(state.params, state.opt_state, initial_loss,
                             jnp.zeros((), jnp.int32), jnp.zeros((), bool), key)
@@ -280,7 +335,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
             j = c * chunk + jnp.arange(chunk)
             rows = jnp.take(context.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
                             mode="clip")
-            losses = per_sample_loss(params, context.normalizer, replay.unpack(rows, obs_size))
+            losses = per_sample_loss(params, context.normalizer, replay.unpack(rows, obs_size),
+                                     context.terminal_weight)
             return total + jnp.sum(jnp.where(j < context.num_val, losses, 0.0))
 
         num_chunks = (context.num_val + chunk - 1) // chunk
@@ -308,7 +364,8 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
             # ... re-shuffled each epoch by a random affine bijection of positions.
             pos = _affine_permute(pos, num_train, epoch_bijection)
             rows = jnp.take(context.data, train_index(context.order[pos]), axis=0)
-            return update(params, opt_state, context.normalizer, replay.unpack(rows, obs_size))
+            return update(params, opt_state, context.normalizer, replay.unpack(rows, obs_size),
+                          context.terminal_weight)
 
         num_batches = (num_train + batch_size - 1) // batch_size
         new_params, new_opt = jax.lax.fori_loop(
@@ -328,7 +385,34 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
     def _finish(context: _TrainContext, carry: _TrainCarry, initial_loss):
         info = TrainInfo(epochs=carry.epochs, validation_loss=carry.best,
                          initial_validation_loss=initial_loss)
-        return ModelState(carry.params, carry.opt_state, context.normalizer), info
+        threshold = (_f1_threshold(context, carry.params) if config.terminal_threshold == "f1"
+                     else jnp.zeros((), jnp.float32))
+        return ModelState(carry.params, carry.opt_state, context.normalizer, threshold), info
+
+    def _f1_threshold(context: _TrainContext, params):
+        """The logit of `THRESHOLD_GRID` with the highest F1 on the validation rows (the
+        lowest such; 0.0 where the rows hold no positive)."""
+        chunk = config.validation_chunk
+        grid = jnp.asarray(THRESHOLD_GRID, jnp.float32)
+
+        def body(c, counts):
+            j = c * chunk + jnp.arange(chunk)
+            rows = jnp.take(context.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
+                            mode="clip")
+            batch = replay.unpack(rows, obs_size)
+            _, logit, _ = _heads(params, context.normalizer, batch.obs, batch.action)
+            valid = (j < context.num_val)[:, None]
+            predicted = jnp.logical_and(logit[:, None] > grid[None, :], valid)  # [chunk, G]
+            actual = jnp.logical_and((batch.terminated > 0)[:, None], valid)
+            tp = jnp.sum(jnp.logical_and(predicted, actual), axis=0)
+            return counts + jnp.stack([tp, jnp.sum(predicted, axis=0) - tp,
+                                       jnp.sum(actual, axis=0) - tp])
+
+        num_chunks = (context.num_val + chunk - 1) // chunk
+        tp, fp, fn = jax.lax.fori_loop(0, num_chunks, body,
+                                       jnp.zeros((3, len(THRESHOLD_GRID)), jnp.int32))
+        f1 = 2 * tp / jnp.maximum(2 * tp + fp + fn, 1)
+        return jnp.where(jnp.max(tp + fn) > 0, grid[jnp.argmax(f1)], 0.0).astype(jnp.float32)
 
     def train(state: ModelState, buf: replay.BufferState, key):
         """Warm-started, early-stopped training on the buffer's transitions (the rule in
@@ -337,4 +421,5 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         carry = compaction.while_loop(_training, _epoch, context, carry, config.compaction)
         return _finish(context, carry, initial_loss)
 
-    return Model(init=init, predict=predict, loss=loss, update=update, train=train)
+    return Model(init=init, predict=predict, terminal=terminal, loss=loss, update=update,
+                 train=train, validation_rows=validation_rows)

@@ -49,10 +49,16 @@ def check_outputs(out, env_name):
     with open(os.path.join(out, "runs.csv")) as f:
         assert len(list(csv.DictReader(f))) == 7 * 2
     with open(os.path.join(out, "phases.csv")) as f:
-        assert len(list(csv.DictReader(f))) == 7 * 2 * 3
+        phases = list(csv.DictReader(f))
+    assert len(phases) == 7 * 2 * 3
+    # Every phase carries the model diagnostics (issue 24).
+    for field in ("terminal_recall", "terminal_precision", "one_step_state_error",
+                  "kstep_state_error_1", "kstep_state_error_32", "kstep_unit_circle_error_16"):
+        assert all(row[field] != "" for row in phases), field
     md = open(os.path.join(out, "results.md")).read()
     assert "| paper (n = 100) |" in md and "META" in md
-    for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png"]:
+    for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png",
+                "model_diagnostics.png"]:
         with open(os.path.join(out, "figures", png), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     for ckpt in ["train/checkpoint.msgpack", "evaluate/checkpoint.msgpack"]:

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rlmeta.dyna import PhaseStats, make_dyna
+from rlmeta.dyna import DIAGNOSTIC_FIELDS, PhaseStats, make_dyna
 from helpers import tiny_config
 from rlmeta.envs import make
 from rlmeta.meta import DOWN, NOOP, UP, MetaConfig, apply_action, features, make_meta_trainer
@@ -39,7 +39,8 @@ def _stats(step, j, ret_err, len_err):
     return PhaseStats(step=jnp.int32(step), num_episodes=z, mean_return=jnp.float32(j),
                       mean_length=z, return_error=jnp.float32(ret_err),
                       length_error=jnp.float32(len_err), eval_return=z, model_epochs=z,
-                      model_validation_loss=z, real_updates=z, finite=jnp.bool_(True))
+                      model_validation_loss=z, real_updates=z, finite=jnp.bool_(True),
+                      **{f: jnp.float32(jnp.nan) for f in DIAGNOSTIC_FIELDS})
 
 
 def test_features_normalised():

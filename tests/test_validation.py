@@ -56,7 +56,9 @@ def _leaf_fields(obj, prefix=""):
 # The fields that are not numbers (choices, flags, names), by their last component;
 # a field of a new kind fails the walk below until it is listed here or walked.
 NOT_NUMERIC = {"env", "preset", "out", "stage", "approaches", "progress",
-               "coordinator_address", "allow_code_change", "compare_to", "loss", "enabled"}
+               "coordinator_address", "allow_code_change", "compare_to", "loss", "enabled",
+               "project_observations", "known_termination", "diagnostics", "terminal_loss",
+               "terminal_threshold"}
 
 
 def _replace(obj, path, value):
@@ -84,7 +86,7 @@ SPECIFIC_BAD = {
     "dyna.max_rollout_length": [65],
     "dyna.epsilon_start": [1.5], "dyna.epsilon_end": [1.01], "dyna.rollout_epsilon": [2.0],
     "dyna.epsilon_decay_steps": [0], "dyna.max_episodes_per_phase": [0],
-    "dyna.final_eval_episodes": [0],
+    "dyna.final_eval_episodes": [0], "dyna.diagnostic_sequences": [0],
     "dyna.dqn.learning_rate": [0.0], "dyna.dqn.discount": [0.0, 1.5],
     "dyna.dqn.batch_size": [0], "dyna.dqn.target_update_period": [0],
     "dyna.model.learning_rate": [0.0], "dyna.model.batch_size": [0],

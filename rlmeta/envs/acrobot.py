@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta.envs.core import Environment, reward_for
+from rlmeta.envs.structure import ObservationStructure
 
 
 @struct.dataclass
@@ -150,6 +151,24 @@ def step(key: jax.Array, state: AcrobotState, action, params: AcrobotParams):
     return observe(next_state), next_state, reward, terminated, truncated, {}
 
 
+def is_terminal_observation(obs: jax.Array, params: AcrobotParams) -> jax.Array:
+    """`is_terminal` from the observation: the tip height is
+    ``-cos θ1 - cos(θ1 + θ2) = -cos θ1 - (cos θ1 cos θ2 - sin θ1 sin θ2)``."""
+    c1, s1, c2, s2 = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
+    return -c1 - (c1 * c2 - s1 * s2) > params.goal_height
+
+
+def bounds(params: AcrobotParams):
+    """``(low, high)`` of the observation: cosines and sines in [-1, 1], clipped velocities."""
+    one = jnp.ones(())
+    v1, v2 = jnp.asarray(params.max_vel_1), jnp.asarray(params.max_vel_2)
+    high = jnp.stack([one, one, one, one, v1, v2])
+    return -high, high
+
+
+# Two (cos, sin) pairs on the unit circle; velocities clipped.
+STRUCTURE = ObservationStructure(angle_pairs=((0, 1), (2, 3)), bounds=bounds)
+
 ENV = Environment(
     name="acrobot",
     num_actions=3,
@@ -158,4 +177,6 @@ ENV = Environment(
     step=step,
     observe=observe,
     is_terminal=is_terminal,
+    observation_structure=STRUCTURE,
+    is_terminal_observation=is_terminal_observation,
 )

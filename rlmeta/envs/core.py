@@ -22,6 +22,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from rlmeta.envs.structure import ObservationStructure
+
 ResetFn = Callable[[jax.Array, Any], tuple[jax.Array, Any]]
 StepFn = Callable[[jax.Array, Any, jax.Array, Any], tuple]
 
@@ -39,6 +41,11 @@ class Environment:
         truncated, info)``; does not reset. ``state.time`` counts steps in the episode.
       observe: ``observe(state, params) -> obs``.
       is_terminal: ``is_terminal(state, params) -> bool``: the goal test of a state.
+      observation_structure: what is known of the observation space (unit-circle
+        pairs, bounds, walls; `rlmeta.envs.structure`), or None where nothing is declared.
+      is_terminal_observation: ``is_terminal_observation(obs, params) -> bool``: the goal
+        test of an observation (applied to a model's predictions: "known termination"),
+        or None where the env does not declare one.
     """
 
     name: str
@@ -48,6 +55,8 @@ class Environment:
     step: StepFn
     observe: Callable[[Any, Any], jax.Array]
     is_terminal: Callable[[Any, Any], jax.Array]
+    observation_structure: ObservationStructure | None = None
+    is_terminal_observation: Callable[[jax.Array, Any], jax.Array] | None = None
 
     def step_autoreset(self, key, state, action, params):
         """`step`, then reset where the episode ended; see `step_autoreset`."""

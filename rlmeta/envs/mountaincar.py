@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta.envs.core import Environment, reward_for
+from rlmeta.envs.structure import ObservationStructure
 
 
 @struct.dataclass
@@ -96,6 +97,22 @@ def step(key: jax.Array, state: MountainCarState, action, params: MountainCarPar
     return observe(next_state), next_state, reward, terminated, truncated, {}
 
 
+def is_terminal_observation(obs: jax.Array, params: MountainCarParams) -> jax.Array:
+    """`is_terminal` of the state whose observation is ``obs`` (position, velocity)."""
+    return is_terminal(MountainCarState(obs[..., 0], obs[..., 1], jnp.zeros((), jnp.int32)),
+                       params)
+
+
+def bounds(params: MountainCarParams):
+    """``(low, high)`` of ``[position, velocity]``."""
+    low = jnp.stack([jnp.asarray(params.min_position), -jnp.asarray(params.max_speed)])
+    high = jnp.stack([jnp.asarray(params.max_position), jnp.asarray(params.max_speed)])
+    return low, high
+
+
+# Positions and velocities are clipped; at the left wall the car stops (v >= 0).
+STRUCTURE = ObservationStructure(bounds=bounds, inelastic_walls=((0, 1),))
+
 ENV = Environment(
     name="mountaincar",
     num_actions=3,
@@ -104,4 +121,6 @@ ENV = Environment(
     step=step,
     observe=observe,
     is_terminal=is_terminal,
+    observation_structure=STRUCTURE,
+    is_terminal_observation=is_terminal_observation,
 )
