@@ -254,6 +254,7 @@ def run_cells(config: AblationConfig, out: str) -> None:
                 bar.update(b)
                 bar.write(f"{name} batch {j + 1}/{num_batches}: mean score "
                           f"{np.mean(score):.1f}, {time.time() - t0:.0f}s")
+                sys.stdout.flush()  # a log file sees each batch line as it is written
 
 
 def main(argv=None) -> int:

@@ -248,41 +248,16 @@ def test_f1_threshold_is_the_best_of_the_grid_on_validation_rows():
 # ---------------------------------------------------------------- options inside a run
 
 
-def _phase_and_plan(env_name, k=8, **overrides):
-    env, params = make(env_name, "paper-train")
-    dyna = make_dyna(env, tiny_config(**overrides))
-    state = dyna.init(jax.random.PRNGKey(3), params)
-    state, stats = jax.jit(dyna.phase)(state)
-    state, plan = jax.jit(dyna.plan)(state, k)
-    return env, params, state, stats, plan
-
-
-def test_projected_rollouts_stay_on_the_space_and_known_termination_labels_by_the_env():
-    env, params, state, stats, plan = _phase_and_plan(
-        "acrobot", project_observations=True, known_termination=True)
-    rows = replay.unpack(state.synthetic.data[: int(state.synthetic.size)], 6)
-    off = off_space(env.observation_structure, rows.next_obs, params)
-    np.testing.assert_allclose(off.unit_circle_error, 0.0, atol=1e-5)
-    assert not bool(jnp.any(off.out_of_bounds))
-    np.testing.assert_array_equal(
-        np.asarray(rows.terminated) > 0,
-        np.asarray(jax.vmap(env.is_terminal_observation, in_axes=(0, None))(rows.next_obs, params)))
-    assert int(plan.ended_terminal) == int(np.sum(np.asarray(rows.terminated) > 0))
-    # The raw predictions before projection do leave the circle (what is reported).
-    assert float(plan.unit_circle_error) > 0.0
-    assert float(stats.terminal_threshold) == 0.0
-
-
 ALL_OPTIONS = {"project_observations": True, "known_termination": True,
                "model": ModelConfig(max_epochs=3, terminal_loss="balanced",
                                     terminal_threshold="f1")}
 
 
 @pytest.fixture(scope="module")
-def mountaincar_runs():
+def acrobot_runs():
     """Per config (as is, every option): the run after phase 1 and K = 0, after phase 2,
     and its planning with K = 8 from there (one compilation of phase and plan each)."""
-    env, params = make("mountaincar", "paper-train")
+    env, params = make("acrobot", "paper-train")
     out = {}
     for name, overrides in (("as-is", {}), ("all", ALL_OPTIONS)):
         dyna = make_dyna(env, tiny_config(**overrides))
@@ -295,9 +270,30 @@ def mountaincar_runs():
     return out
 
 
-def test_as_is_rollouts_report_how_they_ended(mountaincar_runs):
-    _, stats, state, plan = mountaincar_runs["as-is"]
-    rows = replay.unpack(state.synthetic.data[: int(state.synthetic.size)], 2)
+def test_projected_rollouts_stay_on_the_space_and_known_termination_labels_by_the_env(
+        acrobot_runs):
+    env, params = make("acrobot", "paper-train")
+    _, stats, state, plan = acrobot_runs["all"]
+    rows = replay.unpack(state.synthetic.data[: int(state.synthetic.size)], 6)
+    off = off_space(env.observation_structure, rows.next_obs, params)
+    np.testing.assert_allclose(off.unit_circle_error, 0.0, atol=1e-5)
+    assert not bool(jnp.any(off.out_of_bounds))
+    np.testing.assert_array_equal(
+        np.asarray(rows.terminated) > 0,
+        np.asarray(jax.vmap(env.is_terminal_observation, in_axes=(0, None))(rows.next_obs, params)))
+    assert int(plan.ended_terminal) == int(np.sum(np.asarray(rows.terminated) > 0))
+    # The raw predictions before projection do leave the circle (what is reported), and
+    # as is leaves D' off it.
+    assert float(plan.unit_circle_error) > 0.0
+    _, _, plain, _ = acrobot_runs["as-is"]
+    plain_rows = replay.unpack(plain.synthetic.data[: int(plain.synthetic.size)], 6)
+    assert float(jnp.max(off_space(env.observation_structure, plain_rows.next_obs,
+                                   params).unit_circle_error)) > 1e-3
+
+
+def test_as_is_rollouts_report_how_they_ended(acrobot_runs):
+    _, stats, state, plan = acrobot_runs["as-is"]
+    rows = replay.unpack(state.synthetic.data[: int(state.synthetic.size)], 6)
     terminals = int(np.sum(np.asarray(rows.terminated) > 0))
     assert int(plan.ended_terminal) == terminals
     # The P steps are the rollouts that reached K (K steps each), those that ended at a
@@ -307,15 +303,15 @@ def test_as_is_rollouts_report_how_they_ended(mountaincar_runs):
     for field in ("one_step_state_error", "kstep_state_error_1", "kstep_state_error_32",
                   "terminal_true_rate"):
         assert np.isfinite(float(getattr(stats, field))), field
-    # The k-step error grows with k (a learned model on MountainCar).
+    # The k-step error grows with k (a learned model of chaotic dynamics).
     assert float(stats.kstep_state_error_32) > float(stats.kstep_state_error_1)
 
 
-def test_a_k0_run_does_not_depend_on_the_fidelity_options(mountaincar_runs):
+def test_a_k0_run_does_not_depend_on_the_fidelity_options(acrobot_runs):
     """Why the ablation runs K = 0 once: no option changes a K = 0 run's agent (its
     statistics J and learning curve alike)."""
-    (plain, plain_stats, _, _), (full, full_stats, _, _) = (mountaincar_runs["as-is"],
-                                                           mountaincar_runs["all"])
+    (plain, plain_stats, _, _), (full, full_stats, _, _) = (acrobot_runs["as-is"],
+                                                           acrobot_runs["all"])
     chex.assert_trees_all_equal(plain.agent, full.agent)
     chex.assert_trees_all_equal(plain.real, full.real)
     for field in ("mean_return", "eval_return", "num_episodes"):

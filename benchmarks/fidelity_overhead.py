@@ -1,0 +1,116 @@
+"""What the model-fidelity options and diagnostics cost: one K = 16 decision, A/B (issue 24).
+
+Times one decision (``dyna.phase`` then ``dyna.plan(16)``, `harness.decision`) of a batch
+of ``B`` paper-budget runs on ``paper-train``, split over one XLA CPU device per core, for
+these variants of ``DynaConfig.paper(env)``:
+
+- ``no-diagnostics``: as is with ``diagnostics=False`` (the work of the code before the
+  diagnostics, but the planning's end counters);
+- ``as-is``: the paper's model, diagnostics on (the default);
+- ``projection+balanced+threshold``: every candidate option on;
+- ``known-termination``: the env's goal test on the predictions.
+
+Every variant starts from copies of the same warm state (one untimed phase 1 of the as-is
+variant: phase 1 never plans, so what the model learned there differs only by the
+options' training loss), and the variants are timed in interleaved rounds (A B C D A B C
+D ...) so that machine noise hits all alike. Reported: compile time apart, best and
+median seconds per decision, env steps per second, and each variant's ratio to ``as-is``
+and to ``no-diagnostics`` (best over best).
+
+Usage::
+
+    python -m benchmarks.fidelity_overhead                   # both envs, B = 32, ~15 min
+    python -m benchmarks.fidelity_overhead --quick           # tiny smoke run (scratch out)
+
+Writes ``benchmarks/results/fidelity_overhead.json`` (``--quick``: under the temp dir).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+from benchmarks import harness
+
+harness.host_devices()
+
+import jax  # noqa: E402
+
+from benchmarks.harness import compile_timed, fmt_rate  # noqa: E402
+from rlmeta.dyna import DynaConfig, make_dyna  # noqa: E402
+from rlmeta.envs import make  # noqa: E402
+from rlmeta.model import ModelConfig  # noqa: E402
+from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
+
+ROLLOUT_LENGTH = 16
+
+
+def variants(base: DynaConfig) -> dict[str, DynaConfig]:
+    """The timed configurations (see the module docstring)."""
+    options = dataclasses.replace(base.model, terminal_loss="balanced", terminal_threshold="f1")
+    return {
+        "no-diagnostics": dataclasses.replace(base, diagnostics=False),
+        "as-is": base,
+        "projection+balanced+threshold": dataclasses.replace(
+            base, project_observations=True, model=options),
+        "known-termination": dataclasses.replace(base, known_termination=True),
+    }
+
+
+def base_config(env_name: str, quick: bool) -> DynaConfig:
+    if not quick:
+        return DynaConfig.paper(env_name)
+    return DynaConfig(total_steps=1000, phase_steps=500, epsilon_decay_begin=500,
+                      epsilon_decay_steps=500, max_episodes_per_phase=16,
+                      curve_eval_episodes=2, model=ModelConfig(max_epochs=3))
+
+
+def measure(env_name: str, batch_size: int, repeats: int, quick: bool) -> dict:
+    env, params = make(env_name, "paper-train")
+    mesh = batch_mesh(batch_size)
+    configs = variants(base_config(env_name, quick))
+    keys = jax.random.split(jax.random.PRNGKey(0), batch_size)
+    warm_dyna = make_dyna(env, configs["as-is"])
+    state = jax.jit(shard_runs(warm_dyna.init, (0, None), mesh))(keys, params)
+    state, _ = jax.block_until_ready(jax.jit(shard_runs(warm_dyna.phase, (0,), mesh))(state))
+    calls, compile_s = {}, {}
+    for name, config in configs.items():
+        fn = jax.jit(shard_runs(harness.decision(make_dyna(env, config)), (0, None), mesh))
+        compile_s[name], compiled = compile_timed(fn, state, ROLLOUT_LENGTH)
+        calls[name] = (lambda s, c=compiled: c(s, ROLLOUT_LENGTH), (state,))  # no donation
+    timings = harness.time_interleaved(calls, repeats)
+    steps = batch_size * configs["as-is"].phase_steps
+    out = {"env": env_name, "batch_size": batch_size, "rollout_length": ROLLOUT_LENGTH,
+           "variants": {}}
+    for name, t in timings.items():
+        t.pop("result")
+        out["variants"][name] = {
+            **t, "compile_s": compile_s[name], "env_steps_per_sec": steps / t["best_s"],
+            "ratio_to_as_is": t["best_s"] / timings["as-is"]["best_s"],
+            "ratio_to_no_diagnostics": t["best_s"] / timings["no-diagnostics"]["best_s"]}
+        print(f"{env_name} B={batch_size} {name}: best {t['best_s']:.2f}s "
+              f"({fmt_rate(steps / t['best_s'])} steps/s), x{out['variants'][name]['ratio_to_as_is']:.3f} "
+              f"of as-is, x{out['variants'][name]['ratio_to_no_diagnostics']:.3f} of "
+              f"no-diagnostics", flush=True)
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = harness.parser(__doc__, "fidelity_overhead", repeats=3)
+    ap.add_argument("--envs", nargs="+", default=["acrobot", "mountaincar"],
+                    choices=["acrobot", "mountaincar"])
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--quick", action="store_true", help="tiny config, scratch output")
+    args = ap.parse_args(argv)
+    harness.require_positive(ap, args, "batch_size", "repeats")
+    if args.quick and args.out == harness.RESULTS / "fidelity_overhead.json":
+        args.out = harness.SCRATCH / "fidelity_overhead.json"
+    print(harness.describe(), flush=True)
+    results = [measure(e, args.batch_size, args.repeats, args.quick) for e in args.envs]
+    return harness.write(args.out, "fidelity_overhead", args, measures=(
+        "best seconds of one decision (phase + plan(K=16)) per variant, interleaved rounds; "
+        "ratios are best over best"), results=results)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
