@@ -19,7 +19,7 @@ and to ``no-diagnostics`` (best over best).
 
 Usage::
 
-    python -m benchmarks.fidelity_overhead                   # both envs, B = 32, ~15 min
+    python -m benchmarks.fidelity_overhead --batch-size 16 --repeats 2   # ~20 min per env
     python -m benchmarks.fidelity_overhead --quick           # tiny smoke run (scratch out)
 
 Writes ``benchmarks/results/fidelity_overhead.json`` (``--quick``: under the temp dir).
@@ -35,6 +35,7 @@ from benchmarks import harness
 harness.host_devices()
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 from benchmarks.harness import compile_timed, fmt_rate  # noqa: E402
 from rlmeta.dyna import DynaConfig, make_dyna  # noqa: E402
@@ -83,15 +84,20 @@ def measure(env_name: str, batch_size: int, repeats: int, quick: bool) -> dict:
     out = {"env": env_name, "batch_size": batch_size, "rollout_length": ROLLOUT_LENGTH,
            "variants": {}}
     for name, t in timings.items():
-        t.pop("result")
+        _, (stats, _) = t.pop("result")
+        # The options change what the model learns, hence how many epochs early stopping
+        # runs: part of a ratio can be more work, not slower work.
+        epochs = float(np.mean(np.minimum(np.asarray(stats.model_epochs) + 1,
+                                          configs[name].model.max_epochs)))
         out["variants"][name] = {
             **t, "compile_s": compile_s[name], "env_steps_per_sec": steps / t["best_s"],
+            "model_epochs_run": epochs,
             "ratio_to_as_is": t["best_s"] / timings["as-is"]["best_s"],
             "ratio_to_no_diagnostics": t["best_s"] / timings["no-diagnostics"]["best_s"]}
         print(f"{env_name} B={batch_size} {name}: best {t['best_s']:.2f}s "
               f"({fmt_rate(steps / t['best_s'])} steps/s), x{out['variants'][name]['ratio_to_as_is']:.3f} "
               f"of as-is, x{out['variants'][name]['ratio_to_no_diagnostics']:.3f} of "
-              f"no-diagnostics", flush=True)
+              f"no-diagnostics, {epochs:.1f} model epochs per run", flush=True)
     return out
 
 
@@ -106,10 +112,14 @@ def main(argv=None) -> dict:
     if args.quick and args.out == harness.RESULTS / "fidelity_overhead.json":
         args.out = harness.SCRATCH / "fidelity_overhead.json"
     print(harness.describe(), flush=True)
-    results = [measure(e, args.batch_size, args.repeats, args.quick) for e in args.envs]
-    return harness.write(args.out, "fidelity_overhead", args, measures=(
-        "best seconds of one decision (phase + plan(K=16)) per variant, interleaved rounds; "
-        "ratios are best over best"), results=results)
+    results, report = [], None
+    for env_name in args.envs:  # written after each env: a cut-off run keeps what it has
+        results.append(measure(env_name, args.batch_size, args.repeats, args.quick))
+        report = harness.write(args.out, "fidelity_overhead", args, measures=(
+            "best seconds of one decision (phase + plan(K=16)) per variant, interleaved "
+            "rounds; ratios are best over best; model_epochs_run: mean epochs model "
+            "training computed per run in that decision"), results=results)
+    return report
 
 
 if __name__ == "__main__":
