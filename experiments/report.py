@@ -34,6 +34,19 @@ def mean_se(x) -> tuple[float, float]:
 # MountainCar's paper presets pay 0 on the time-out step (-199), Acrobot's -1 (-200).
 FAILED_AT_OR_BELOW = {"mountaincar": -199.0, "acrobot": -200.0}
 BOOTSTRAP_RESAMPLES = 10_000
+
+
+def split_label(config, split: str) -> str:
+    """How the report names the study's ``split`` env ("train" or "test"): its preset,
+    plus its params overrides, e.g. ``paper-test`` or ``default params, gravity=12.0``."""
+    from rlmeta.envs import is_gymnax
+
+    if is_gymnax(config.env):
+        preset = "default params"
+    else:
+        preset = "paper-train" if split == "train" else "paper-test"
+    changes = config.train_env_params if split == "train" else config.test_env_params
+    return ", ".join([preset, *changes])
 BOOTSTRAP_SEED = 0
 
 
@@ -72,7 +85,8 @@ def analysis(env: str, results: dict, approaches) -> dict:
         low, high = bootstrap_ci(score, iqm)
         record = {"n": int(len(score)), "mean": m, "se": se, "median": float(np.median(score)),
                   "iqm": float(iqm(score)), "iqm_ci95": [low, high],
-                  "failed_fraction": float(np.mean(score <= FAILED_AT_OR_BELOW[env]))}
+                  "failed_fraction": (float(np.mean(score <= FAILED_AT_OR_BELOW[env]))
+                                      if env in FAILED_AT_OR_BELOW else None)}
         if "stats.eval_return" in results[a]:
             curve = np.asarray(results[a]["stats.eval_return"], np.float64)[:, -1]
             record["last_curve_point"], record["last_curve_point_se"] = mean_se(curve)
@@ -92,6 +106,10 @@ def analysis(env: str, results: dict, approaches) -> dict:
     return out
 
 
+def _percent(fraction) -> str:
+    return "-" if fraction is None else f"{100 * fraction:.0f}%"
+
+
 def analysis_markdown(env: str, stats: dict) -> str:
     """The analysis as markdown: a per-approach table, the paired differences, a sentence."""
     rows = ["| approach | n | mean ± SE | median | IQM [95% CI] | failed | last curve point "
@@ -101,7 +119,7 @@ def analysis_markdown(env: str, stats: dict) -> str:
                 if "last_curve_point" in r else "-")
         rows.append(f"| {a} | {r['n']} | {r['mean']:.1f} ± {r['se']:.1f} | {r['median']:.1f} | "
                     f"{r['iqm']:.1f} [{r['iqm_ci95'][0]:.1f}, {r['iqm_ci95'][1]:.1f}] | "
-                    f"{100 * r['failed_fraction']:.0f}% | {last} |")
+                    f"{_percent(r['failed_fraction'])} | {last} |")
     text = "\n".join(rows) + "\n"
     paired = stats["paired_vs_meta"]
     if paired:
@@ -163,10 +181,13 @@ def table_markdown(env: str, results: dict, approaches) -> str:
     for a in cols:
         m, se = mean_se(results[a]["score"])
         ours.append(f"{m:.1f} ± {se:.1f}")
-    paper = [f"{PAPER_TABLE[env][a][0]} ± {PAPER_TABLE[env][a][1]}" for a in cols]
     n = {len(np.asarray(results[a]["score"])) for a in cols}
-    return (head + f"| ours ({env}, n = {', '.join(map(str, sorted(n)))}) | " + " | ".join(ours)
-            + " |\n" + "| paper (n = 100) | " + " | ".join(paper) + " |\n")
+    table = (head + f"| ours ({env}, n = {', '.join(map(str, sorted(n)))}) | "
+             + " | ".join(ours) + " |\n")
+    if env not in PAPER_TABLE:  # an env the paper did not study
+        return table
+    paper = [f"{PAPER_TABLE[env][a][0]} ± {PAPER_TABLE[env][a][1]}" for a in cols]
+    return table + "| paper (n = 100) | " + " | ".join(paper) + " |\n"
 
 
 def _save(fig, out: str, name: str) -> str:
@@ -182,8 +203,10 @@ def _save(fig, out: str, name: str) -> str:
 
 
 def figures(env: str, results: dict, train_records, out: str,
-            max_rollout_length: int) -> list[str]:
-    """Learning curves, META's K per phase, and the meta-training curve (PNG)."""
+            max_rollout_length: int, labels: tuple[str, str] = ("paper-train", "paper-test")
+            ) -> list[str]:
+    """Learning curves, META's K per phase, and the meta-training curve (PNG); ``labels``
+    name the train and test envs (`split_label`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -200,7 +223,7 @@ def figures(env: str, results: dict, train_records, out: str,
         ax.plot(steps, m, label=a)
         ax.fill_between(steps, m - se, m + se, alpha=0.2)
     ax.set(xlabel="real env steps", ylabel="greedy evaluation return",
-           title=f"{env} (paper-test): mean ± SE over runs")
+           title=f"{env} ({labels[1]}): mean ± SE over runs")
     ax.legend(fontsize=8)
     written.append(_save(fig, out, "learning_curves.png"))
 
@@ -221,7 +244,7 @@ def figures(env: str, results: dict, train_records, out: str,
         w = max(1, min(50, len(score) // 5))
         smooth = np.convolve(score, np.ones(w) / w, mode="valid")
         ax.plot(np.arange(w, len(score) + 1), smooth, label=f"moving mean ({w})")
-        ax.set(xlabel="meta-episode", ylabel="final score (paper-train)",
+        ax.set(xlabel="meta-episode", ylabel=f"final score ({labels[0]})",
                title=f"{env}: metareasoner training")
         ax.legend(fontsize=8)
         written.append(_save(fig, out, "meta_training.png"))
@@ -292,7 +315,7 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     stats = analysis(config.env, results, approaches)
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
         "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
-        "paper": PAPER_TABLE[config.env],
+        "paper": PAPER_TABLE.get(config.env),
         "runs": {a: _jsonable(results[a]) for a in approaches},
         "meta_training": _jsonable(train_records) if train_records else None,
     }))
@@ -315,22 +338,25 @@ def write_all(config, out: str, results: dict, train_records) -> None:
             for p in range(ks.shape[1]):
                 w.writerow([a, i, p + 1, int(ks[i, p])] + [c[i, p].item() for c in cols])
     atomic_write_text(os.path.join(out, "phases.csv"), rows.getvalue())
+    labels = (split_label(config, "train"), split_label(config, "test"))
     pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out,
-                   config.dyna.max_rollout_length)
+                   config.dyna.max_rollout_length, labels)
     # The model diagnostics of the approach that plans the most (META where scored).
     with_diagnostics = [a for a in approaches if has_diagnostics(results[a])]
     if with_diagnostics:
         shown = "META" if "META" in with_diagnostics else max(
             with_diagnostics, key=lambda a: float(np.mean(results[a]["rollout_lengths"])))
         pngs.append(diagnostics_figure(
-            results[shown], f"{config.env} (paper-test): model diagnostics, {shown} runs",
+            results[shown], f"{config.env} ({labels[1]}): model diagnostics, {shown} runs",
             out, "model_diagnostics.png"))
     d = config.dyna
+    paper = (" The paper's row is its full protocol (N = 150k / 120k steps, 2000 "
+             "meta-episodes)." if config.env in PAPER_TABLE else
+             f" Trained on `{labels[0]}`.")
     md = (f"# {config.env}: {config.preset} preset\n\nFinal greedy evaluation on "
-          f"`paper-test` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "
-          f"{d.total_steps} real steps, {config.meta_episodes} meta-training episodes. The "
-          f"paper's row is its full protocol (N = 150k / 120k steps, 2000 "
-          f"meta-episodes).\n\n{table}\n## Analysis\n\n{analysis_markdown(config.env, stats)}\n"
+          f"`{labels[1]}` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "
+          f"{d.total_steps} real steps, {config.meta_episodes} meta-training episodes."
+          f"{paper}\n\n{table}\n## Analysis\n\n{analysis_markdown(config.env, stats)}\n"
           + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
     atomic_write_text(os.path.join(out, "results.md"), md)
     print(table)

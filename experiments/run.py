@@ -3,6 +3,7 @@
     python -m experiments.run --env acrobot                  # the paper protocol
     python -m experiments.run --env mountaincar --preset small
     python -m experiments.run --env acrobot --preset smoke --out /tmp/smoke
+    python -m experiments.run --env gymnax:CartPole-v1 --test-env-params gravity=12.0
     python -m experiments.run --help                         # every option
 
 Stages (``--stage``): ``train`` (2000 meta-episodes on ``paper-train`` in vmapped
@@ -11,7 +12,10 @@ batches of B inner runs), ``evaluate`` (each approach: 100 inner runs on ``paper
 far the study in ``--out`` is. Each stage checkpoints after every batch (atomic write)
 and rerunning the same command resumes where it stopped, with exactly the results of an
 uninterrupted run. A preset is only a set of defaults: every field can be overridden
-(``--dyna.total-steps 30000``).
+(``--dyna.total-steps 30000``). ``--env gymnax:<id>`` runs any gymnax env with discrete
+actions and a flat observation (presets ``small``, the default there, and ``smoke``),
+trained and tested on gymnax's default params as changed by ``--train-env-params`` and
+``--test-env-params`` (``NAME=VALUE ...``; these also apply to our envs' paper presets).
 
 Every option is range-checked before anything is written (exit 2). One process at a
 time works on a results directory (``<out>/.lock``), and a study is resumed only under
@@ -53,10 +57,23 @@ from rlmeta.model import ModelConfig  # noqa: E402
 class StudyConfig:
     """One study: metareasoner training, evaluation of every approach, report."""
 
-    env: Literal["mountaincar", "acrobot"] = "acrobot"
-    """Environment (trained on its paper-train preset, scored on paper-test)."""
+    env: str = "acrobot"
+    """Environment: mountaincar or acrobot (trained on its paper-train preset, scored on
+    paper-test), or gymnax:<id> for a gymnax env with discrete actions and a flat
+    observation (Acrobot-v1, CartPole-v1, MountainCar-v0, ...; trained and scored on
+    gymnax's default params, changed by --train-env-params / --test-env-params). What
+    each env declares for the model-fidelity options: ours declare their observation
+    structure and goal test; a gymnax env declares its observation space's bounds
+    (Acrobot-v1 also its (cos, sin) pairs, MountainCar-v0 its left wall) but no goal test,
+    so --dyna.known-termination is refused there. config.json records it."""
     preset: Literal["paper", "small", "smoke"] = "paper"
-    """Defaults: paper (full protocol), small (~20-25 min on 2 cores), smoke (~1-2 min)."""
+    """Defaults: paper (full protocol; our envs only), small (~20-25 min on 2 cores; the
+    default for a gymnax env), smoke (~1-2 min). A gymnax env's presets scale with its
+    episode step limit."""
+    train_env_params: tuple[str, ...] = ()
+    """Overrides of the training env's params, NAME=VALUE ... (e.g. gravity=9.8)."""
+    test_env_params: tuple[str, ...] = ()
+    """Overrides of the test env's params, NAME=VALUE ... (e.g. gravity=12.0 masspole=0.2)."""
     out: str | None = None
     """Results directory (default: runs/<env>-<preset>)."""
     stage: Literal["all", "train", "evaluate", "report", "status"] = "all"
@@ -109,7 +126,15 @@ MAX_SEED = 2**32 - 1 - 1_000_003
 
 
 def preset_config(env: str, preset: str) -> StudyConfig:
-    """The defaults of ``preset`` for ``env``."""
+    """The defaults of ``preset`` for ``env`` (ValueError: an unknown env, or a preset the
+    env does not have)."""
+    from rlmeta.envs import is_gymnax
+
+    if is_gymnax(env):
+        return _gymnax_preset_config(env, preset)
+    from rlmeta.envs import make
+
+    make(env)  # an unknown name: ValueError listing the valid ones
     if preset == "paper":
         dyna = DynaConfig.paper(env)
         return StudyConfig(env=env, preset=preset, dyna=dyna,
@@ -136,6 +161,24 @@ def preset_config(env: str, preset: str) -> StudyConfig:
                                        updates_per_transition=2))
 
 
+def _gymnax_preset_config(env: str, preset: str) -> StudyConfig:
+    """A gymnax env's ``small`` or ``smoke`` preset: ours, with phases scaled to its
+    episode step limit L (small: 10 phases of 8 L real steps, so a 500-step env such as
+    CartPole-v1 gets our small preset's 4000-step phases; smoke: 3 phases of L steps)."""
+    from rlmeta.envs import make
+
+    if preset == "paper":
+        raise ValueError(f"the paper preset is the paper's protocol for mountaincar and "
+                         f"acrobot only; use --preset small or smoke for {env}")
+    limit = int(make(env)[1].max_steps_in_episode)
+    base = preset_config("acrobot", preset)
+    phase = 8 * limit if preset == "small" else limit
+    dyna = dataclasses.replace(base.dyna, total_steps=(10 if preset == "small" else 3) * phase,
+                               phase_steps=phase, epsilon_decay_begin=phase,
+                               epsilon_decay_steps=phase)
+    return dataclasses.replace(base, env=env, preset=preset, dyna=dyna)
+
+
 def _prescan(argv, flag, valid, default):
     """The value of ``--flag`` in argv if valid (tyro reports invalid ones)."""
     for i, arg in enumerate(argv):
@@ -145,7 +188,7 @@ def _prescan(argv, flag, valid, default):
             value = arg.split("=", 1)[1]
         else:
             continue
-        return value if value in valid else default
+        return value if valid is None or value in valid else default
     return default
 
 
@@ -156,6 +199,7 @@ def validate(config: StudyConfig) -> None:
     range is checked by its dataclass's ``__post_init__``). `StudyConfig.__post_init__`
     calls it, so no invalid StudyConfig can be built.
     """
+    check_env(config)
     # A learning rate of 0 is a valid DQNConfig (a frozen network) but learns nothing.
     cc.check_positive("dyna.dqn.learning_rate", config.dyna.dqn.learning_rate)
     cc.check_positive("meta.dqn.learning_rate", config.meta.dqn.learning_rate)
@@ -184,6 +228,44 @@ def validate(config: StudyConfig) -> None:
             f"meta.replay_capacity ({config.meta.replay_capacity}) must hold every "
             f"meta-transition: >= meta_episodes x dyna.num_phases = {config.meta_episodes} "
             f"x {config.dyna.num_phases} = {needed} (--meta.replay-capacity {needed})")
+
+
+def study_env(config: StudyConfig, split: str):
+    """``(env, params)`` of the study's ``split`` ("train" or "test"): the env's study
+    preset (`rlmeta.envs.study_presets`) with that split's params overrides."""
+    from rlmeta.envs import make, override, study_presets
+
+    train, test = study_presets(config.env)
+    env, params = make(config.env, train if split == "train" else test)
+    changes = config.train_env_params if split == "train" else config.test_env_params
+    try:
+        return env, override(params, changes)
+    except ValueError as e:
+        raise ValueError(f"--{split}-env-params: {e}") from None
+
+
+def env_declares(env) -> dict:
+    """What ``env`` declares for the model-fidelity options (for config.json)."""
+    structure = env.observation_structure
+    return {"observation_structure": structure.describe() if structure else "nothing",
+            "known_termination": env.is_terminal_observation is not None}
+
+
+def check_env(config: StudyConfig) -> None:
+    """ValueError (one line) for an env, preset, params override or fidelity option the
+    study's env cannot take (builds the env's params; compiles nothing)."""
+    from rlmeta.envs import is_gymnax
+
+    if is_gymnax(config.env) and config.preset == "paper":
+        preset_config(config.env, config.preset)  # raises, naming the valid presets
+    env, _ = study_env(config, "train")
+    study_env(config, "test")
+    if config.dyna.project_observations and env.observation_structure is None:
+        raise ValueError(f"dyna.project_observations: {config.env} declares no "
+                         "observation structure")
+    if config.dyna.known_termination and env.is_terminal_observation is None:
+        raise ValueError(f"dyna.known_termination: {config.env} declares no goal test on "
+                         "observations (only mountaincar and acrobot do)")
 
 
 def identity(config: StudyConfig) -> dict:
@@ -235,8 +317,10 @@ def _qualify(message: str, argv) -> str:
 
 def parse(argv) -> StudyConfig:
     """argv -> validated StudyConfig (ValueError / SystemExit on bad input)."""
-    env = _prescan(argv, "env", ENVS, "acrobot")
-    preset = _prescan(argv, "preset", PRESETS, "paper")
+    from rlmeta.envs import is_gymnax
+
+    env = _prescan(argv, "env", None, "acrobot")
+    preset = _prescan(argv, "preset", PRESETS, "small" if is_gymnax(env) else "paper")
     try:
         config = _cli(argv, preset_config(env, preset))
     except _Rejected as e:
@@ -247,7 +331,8 @@ def parse(argv) -> StudyConfig:
 
 def output_dir(config: StudyConfig) -> str:
     """The results directory: ``--out``, or ``runs/<env>-<preset>``."""
-    return config.out or os.path.join("runs", f"{config.env}-{config.preset}")
+    return config.out or os.path.join("runs",
+                                      f"{config.env.replace(':', '-')}-{config.preset}")
 
 
 def _git(*args) -> str | None:
@@ -466,6 +551,7 @@ def prepare_output(config: StudyConfig) -> str:
                      "optax": optax.__version__, "python": sys.version.split()[0]},
         "git_commit": _git_commit(),
         "code_fingerprint": fingerprint.code_fingerprint(),
+        "env_declares": env_declares(study_env(config, "train")[0]),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))

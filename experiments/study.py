@@ -26,7 +26,6 @@ from experiments import checkpoint
 from experiments.checkpoint import CheckpointError
 from rlmeta import schedules
 from rlmeta.dyna import make_dyna
-from rlmeta.envs import make
 from rlmeta.meta import make_meta_trainer
 from rlmeta.parallel import batch_mesh, is_main_process, shard_runs, to_host
 
@@ -35,8 +34,10 @@ TRAIN_CKPT = os.path.join("train", "checkpoint.msgpack")
 EVAL_CKPT = os.path.join("evaluate", "checkpoint.msgpack")
 
 
-def _setup(config, preset, batch_size):
-    env, params = make(config.env, preset)
+def _setup(config, split, batch_size):
+    from experiments.run import study_env
+
+    env, params = study_env(config, split)
     dyna = make_dyna(env, config.dyna)
     mesh = batch_mesh(batch_size)
     trainer = make_meta_trainer(dyna, config.meta, params.max_steps_in_episode, mesh)
@@ -102,8 +103,9 @@ def load_train(config, out, trainer):
 
 
 def train(config, out):
-    """Meta-train for ``config.meta_episodes`` on paper-train, checkpointing every batch."""
-    _, params, _, trainer, _ = _setup(config, "paper-train", config.meta.batch_size)
+    """Meta-train for ``config.meta_episodes`` on the train env (paper-train for our envs),
+    checkpointing every batch."""
+    _, params, _, trainer, _ = _setup(config, "train", config.meta.batch_size)
     b = config.meta.batch_size
     num_batches = config.meta_episodes // b
     meta, start, records = load_train(config, out, trainer)
@@ -138,8 +140,9 @@ def _heuristic_runner(dyna, mesh):
 
 
 def evaluate(config, out):
-    """Score every approach with ``eval_runs`` inner runs on paper-test."""
-    _, params, dyna, trainer, mesh = _setup(config, "paper-test", config.eval_batch_size)
+    """Score every approach with ``eval_runs`` inner runs on the test env (paper-test for
+    our envs)."""
+    _, params, dyna, trainer, mesh = _setup(config, "test", config.eval_batch_size)
     path = os.path.join(out, EVAL_CKPT)
     done = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
     b = config.eval_batch_size

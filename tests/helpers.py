@@ -31,8 +31,9 @@ def cli(args, env, **kw):
                           capture_output=True, text=True, **kw)
 
 
-def check_outputs(out, env_name):
-    """Every output file of a smoke study exists and parses, with the expected sizes."""
+def check_outputs(out, env_name, paper=True):
+    """Every output file of a smoke study exists and parses, with the expected sizes
+    (``paper``: the paper has the env, so results.md shows its row)."""
     from experiments import checkpoint
 
     with open(os.path.join(out, "config.json")) as f:
@@ -56,7 +57,7 @@ def check_outputs(out, env_name):
                   "kstep_state_error_1", "kstep_state_error_32", "kstep_unit_circle_error_16"):
         assert all(row[field] != "" for row in phases), field
     md = open(os.path.join(out, "results.md")).read()
-    assert "| paper (n = 100) |" in md and "META" in md
+    assert ("| paper (n = 100) |" in md) == paper and "META" in md
     for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png",
                 "model_diagnostics.png"]:
         with open(os.path.join(out, "figures", png), "rb") as f:

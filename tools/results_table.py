@@ -50,6 +50,8 @@ def table(directories: list[str]) -> str:
                  f"{study['dyna']['total_steps'] // 1000}k steps, "
                  f"{study['meta_episodes']} meta-episodes; {commit}, started {date})")
         lines.append(f"| {label} | " + " | ".join(ours) + " |")
+        if not results.get("paper"):  # an env the paper did not study
+            continue
         paper = [("{} ± {}".format(*results["paper"][a]) if a in results["paper"] else "-")
                  for a in approaches]
         lines.append(f"| {env}, paper (n = 100, full protocol) | " + " | ".join(paper) + " |")

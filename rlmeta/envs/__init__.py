@@ -1,4 +1,5 @@
-"""Pure-JAX MountainCar and Acrobot with perturbable physics (SPEC section 1).
+"""Pure-JAX MountainCar and Acrobot with perturbable physics (SPEC section 1), and any
+fitting gymnax env as ``make("gymnax:<id>")``.
 
 Use `make(name, preset)` for ``(env, params)``; `env.reset`/`env.step` are pure
 functions of ``(key, [state, action,] params)`` that compose with `jit` and `vmap`.
@@ -7,8 +8,8 @@ functions of ``(key, [state, action,] params)`` that compose with `jit` and `vma
 from rlmeta.envs.acrobot import AcrobotParams, AcrobotState
 from rlmeta.envs.core import Environment, reward_for, step_autoreset
 from rlmeta.envs.mountaincar import MountainCarParams, MountainCarState
-from rlmeta.envs.perturb import perturb
-from rlmeta.envs.registry import env_names, make, preset_names
+from rlmeta.envs.perturb import override, perturb
+from rlmeta.envs.registry import env_names, is_gymnax, make, preset_names, study_presets
 
 __all__ = [
     "AcrobotParams",
@@ -17,11 +18,14 @@ __all__ = [
     "MountainCarParams",
     "MountainCarState",
     "env_names",
+    "is_gymnax",
     "make",
+    "override",
     "perturb",
     "preset_names",
     "reward_for",
     "step_autoreset",
+    "study_presets",
 ]
 
 

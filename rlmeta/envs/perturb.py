@@ -60,3 +60,75 @@ def perturb(params: Any, batch_size: int, key: jax.Array | None = None, **fields
         else:
             replacements[name] = jnp.full((batch_size,), value, dtype=dtype)
     return batch.replace(**replacements)
+
+
+def override(params: Any, assignments) -> Any:
+    """``params`` with some scalar fields set: one env variant for a whole study.
+
+    ``assignments`` is a sequence of ``"name=value"`` strings (as on a command line) or a
+    mapping ``{name: value}``. Each value is converted to the type of the field's current
+    value (bool, int or float: ``max_steps_in_episode=300`` stays an int). Unlike
+    `perturb`, static fields may be set too (they hold for the whole study).
+
+    Example::
+
+        env, params = rlmeta.envs.make("gymnax:CartPole-v1")
+        test_params = override(params, ["gravity=12.0", "masspole=0.2"])
+
+    Raises:
+      ValueError: for a malformed assignment, a field named twice, an unknown field (the
+        message lists the valid ones), a non-scalar field, or a value of the wrong type.
+    """
+    if isinstance(assignments, str):
+        raise ValueError(f"assignments must be a list of name=value, got the string "
+                         f"{assignments!r}")
+    if hasattr(assignments, "items"):
+        pairs = list(assignments.items())
+    else:
+        pairs = []
+        for item in assignments:
+            name, sep, value = str(item).partition("=")
+            if not sep or not name.strip() or not value.strip():
+                raise ValueError(f"env params override {item!r} is not name=value")
+            pairs.append((name.strip(), value.strip()))
+    names = [n for n, _ in pairs]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"env params {repeated} are set more than once")
+    fields = {f.name for f in dataclasses.fields(params)}
+    scalar = {n for n in fields if jnp.ndim(getattr(params, n)) == 0}
+    replacements = {}
+    for name, value in pairs:
+        if name not in fields:
+            raise ValueError(f"unknown env params field {name!r}; valid fields: "
+                             f"{', '.join(sorted(scalar))}")
+        if name not in scalar:
+            raise ValueError(f"env params field {name!r} is not a scalar and cannot be set")
+        replacements[name] = _convert(name, value, getattr(params, name))
+    return params.replace(**replacements)
+
+
+def _convert(name: str, value, current):
+    """``value`` as the type of ``current`` (a field's value), or ValueError."""
+    kind = jnp.asarray(current).dtype
+    text = str(value).strip()
+    try:
+        if kind == jnp.bool_:
+            if isinstance(value, bool):
+                return value
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return text.lower() in ("true", "1")
+        if jnp.issubdtype(kind, jnp.integer):
+            number = float(text)
+            if number != int(number):
+                raise ValueError
+            return int(number)
+        number = float(text)
+    except (TypeError, ValueError):
+        kind_name = ("a bool" if kind == jnp.bool_ else
+                     "an int" if jnp.issubdtype(kind, jnp.integer) else "a float")
+        raise ValueError(f"env params field {name!r} takes {kind_name}, got {value!r}") from None
+    if not jnp.isfinite(number):
+        raise ValueError(f"env params field {name!r} must be finite, got {value!r}")
+    return number
