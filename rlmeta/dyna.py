@@ -60,7 +60,8 @@ from rlmeta.dqn import (
 from rlmeta.envs.core import Environment, autoreset_draws, step_autoreset_presampled
 from rlmeta.envs.structure import off_space, project
 from rlmeta.episodes import EpisodeLog
-from rlmeta.model import VALIDATION_EVERY, Model, ModelConfig, ModelState, make_model
+from rlmeta.model import (VALIDATION_EVERY, Model, ModelConfig, ModelState,
+                          fold_validation_rows, make_model)
 
 PAPER_TOTAL_STEPS = {"mountaincar": 150_000, "acrobot": 120_000}
 
@@ -489,14 +490,8 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
         model_state, real, params = state.model, state.real, state.env_params
         scale = model_state.normalizer.obs_std
         num_val = real.size // VALIDATION_EVERY
-        chunk = config.model.validation_chunk
 
-        def chunk_sums(c, sums):
-            # Validation rows c * chunk ... (c + 1) * chunk - 1 of D.
-            j = c * chunk + jnp.arange(chunk)
-            rows = replay.unpack(jnp.take(real.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1,
-                                          axis=0, mode="clip"), obs_size)
-            valid = j < num_val
+        def chunk_sums(sums, rows, valid):
             next_obs, reward, terminal, raw = model_step(model_state, params, rows.obs,
                                                          rows.action)
             counts = diag.confusion_counts(terminal, rows.terminated > 0, valid)
@@ -509,8 +504,8 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
                 total(diag.state_error(next_obs, rows.next_obs, scale)),
                 total(jnp.abs(reward - rows.reward)), total(circle), total(outside)])])
 
-        num_chunks = (num_val + chunk - 1) // chunk
-        sums = jax.lax.fori_loop(0, num_chunks, chunk_sums, jnp.zeros((8,), jnp.float32))
+        sums = fold_validation_rows(real.data, num_val, obs_size, config.model.validation_chunk,
+                                    chunk_sums, jnp.zeros((8,), jnp.float32))
         terminal = diag.terminal_metrics(sums[:4])
         rows_seen = jnp.where(num_val > 0, num_val.astype(jnp.float32), jnp.nan)
         one_step = sums[4:] / rows_seen

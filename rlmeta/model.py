@@ -56,6 +56,27 @@ VALIDATION_EVERY = 5  # every fifth transition validates: the 80/20 split
 _AFFINE_LIMIT = 1 << 20  # `_affine_permute` is exact for sets up to this size
 
 
+def validation_chunk(data: jax.Array, num_val, start, size: int, obs_size: int):
+    """Validation rows ``start ... start + size - 1`` of a buffer's packed ``data`` (every
+    `VALIDATION_EVERY`-th row): ``(Transition [size, ...], valid [size])``, ``valid``
+    False past the buffer's ``num_val`` validation rows (those rows are clipped copies)."""
+    j = start + jnp.arange(size)
+    rows = jnp.take(data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0, mode="clip")
+    return replay.unpack(rows, obs_size), j < num_val
+
+
+def fold_validation_rows(data: jax.Array, num_val, obs_size: int, chunk: int, fn, init):
+    """``fn(carry, rows, valid) -> carry`` over a buffer's validation rows, ``chunk`` rows
+    at a time (`validation_chunk`; the last chunk is padded with ``valid`` False): one
+    dynamic-length loop, as long as the buffer's fill needs."""
+
+    def body(c, carry):
+        rows, valid = validation_chunk(data, num_val, c * chunk, chunk, obs_size)
+        return fn(carry, rows, valid)
+
+    return jax.lax.fori_loop(0, (num_val + chunk - 1) // chunk, body, init)
+
+
 def _primes_above(start: int, count: int) -> list[int]:
     found, n = [], start
     while len(found) < count:
@@ -300,10 +321,7 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
     def validation_rows(buf: replay.BufferState, num_rows: int):
         """The first ``num_rows`` validation rows of D (static count): ``(Transition
         [num_rows, ...], valid [num_rows])``, ``valid`` False past D's validation rows."""
-        j = jnp.arange(num_rows)
-        rows = jnp.take(buf.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
-                        mode="clip")
-        return replay.unpack(rows, obs_size), j < buf.size // VALIDATION_EVERY
+        return validation_chunk(buf.data, buf.size // VALIDATION_EVERY, 0, num_rows, obs_size)
 
     # ---- training, split into per-run pieces so that a batched rule can reuse them ----
 
@@ -329,18 +347,12 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
         return context, carry, initial_loss
 
     def _validation_loss(context: _TrainContext, params):
-        chunk = config.validation_chunk
+        def add(total, rows, valid):
+            losses = per_sample_loss(params, context.normalizer, rows, context.terminal_weight)
+            return total + jnp.sum(jnp.where(valid, losses, 0.0))
 
-        def body(c, total):
-            j = c * chunk + jnp.arange(chunk)
-            rows = jnp.take(context.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
-                            mode="clip")
-            losses = per_sample_loss(params, context.normalizer, replay.unpack(rows, obs_size),
-                                     context.terminal_weight)
-            return total + jnp.sum(jnp.where(j < context.num_val, losses, 0.0))
-
-        num_chunks = (context.num_val + chunk - 1) // chunk
-        total = jax.lax.fori_loop(0, num_chunks, body, jnp.zeros((), jnp.float32))
+        total = fold_validation_rows(context.data, context.num_val, obs_size,
+                                     config.validation_chunk, add, jnp.zeros((), jnp.float32))
         return total / jnp.maximum(context.num_val, 1).astype(jnp.float32)
 
     def _training(carry: _TrainCarry):
@@ -392,25 +404,20 @@ def make_model(config: ModelConfig, obs_size: int, num_actions: int) -> Model:
     def _f1_threshold(context: _TrainContext, params):
         """The logit of `THRESHOLD_GRID` with the highest F1 on the validation rows (the
         lowest such; 0.0 where the rows hold no positive)."""
-        chunk = config.validation_chunk
         grid = jnp.asarray(THRESHOLD_GRID, jnp.float32)
 
-        def body(c, counts):
-            j = c * chunk + jnp.arange(chunk)
-            rows = jnp.take(context.data, j * VALIDATION_EVERY + VALIDATION_EVERY - 1, axis=0,
-                            mode="clip")
-            batch = replay.unpack(rows, obs_size)
+        def add(counts, batch, valid):
             _, logit, _ = _heads(params, context.normalizer, batch.obs, batch.action)
-            valid = (j < context.num_val)[:, None]
+            valid = valid[:, None]
             predicted = jnp.logical_and(logit[:, None] > grid[None, :], valid)  # [chunk, G]
             actual = jnp.logical_and((batch.terminated > 0)[:, None], valid)
             tp = jnp.sum(jnp.logical_and(predicted, actual), axis=0)
             return counts + jnp.stack([tp, jnp.sum(predicted, axis=0) - tp,
                                        jnp.sum(actual, axis=0) - tp])
 
-        num_chunks = (context.num_val + chunk - 1) // chunk
-        tp, fp, fn = jax.lax.fori_loop(0, num_chunks, body,
-                                       jnp.zeros((3, len(THRESHOLD_GRID)), jnp.int32))
+        tp, fp, fn = fold_validation_rows(context.data, context.num_val, obs_size,
+                                          config.validation_chunk, add,
+                                          jnp.zeros((3, len(THRESHOLD_GRID)), jnp.int32))
         f1 = 2 * tp / jnp.maximum(2 * tp + fp + fn, 1)
         return jnp.where(jnp.max(tp + fn) > 0, grid[jnp.argmax(f1)], 0.0).astype(jnp.float32)
 
