@@ -149,14 +149,15 @@ CKPT = "checkpoint.msgpack"
 
 def parse(argv) -> AblationConfig:
     """argv -> AblationConfig (ValueError / SystemExit on bad input)."""
-    import tyro
-
-    from experiments.run import ENVS, PRESETS, _prescan, preset_config
+    from experiments.run import ENVS, PRESETS, _cli, _prescan, _qualify, _Rejected, preset_config
 
     env = _prescan(argv, "env", ENVS, "acrobot")
     preset = _prescan(argv, "preset", PRESETS, "paper")
     default = AblationConfig(env=env, preset=preset, dyna=preset_config(env, preset).dyna)
-    return tyro.cli(AblationConfig, default=default, args=argv, description=__doc__)
+    try:
+        return _cli(argv, default, __doc__)
+    except _Rejected as e:
+        raise ValueError(_qualify(str(e), argv)) from None
 
 
 def prepare(config: AblationConfig, out: str) -> None:
@@ -164,7 +165,7 @@ def prepare(config: AblationConfig, out: str) -> None:
     check that the one there is this one and that its code is this code while cells are
     left (ValueError, one line)."""
     from experiments import checkpoint, fingerprint
-    from experiments.run import _git_commit, check_output_path
+    from experiments.run import _git_commit, check_output_path, identity_differences
 
     check_output_path(out)
     path = os.path.join(out, "config.json")
@@ -172,9 +173,12 @@ def prepare(config: AblationConfig, out: str) -> None:
     if os.path.exists(path):
         with open(path) as f:
             record = json.load(f)
-        if record.get("ablation") != identity(config):
-            raise ValueError(f"{out} holds a different ablation; use another --out or the "
-                             "same options")
+        recorded = record.get("ablation")
+        diff = (identity_differences(recorded, config) if isinstance(recorded, dict)
+                else ["everything"])
+        if diff:
+            raise ValueError(f"{out} holds a different ablation (differs in: "
+                             f"{', '.join(diff[:6])}); use another --out or the same options")
         if (config.stage != "report" and pending(config, out)
                 and record["code_fingerprint"]["sha256"] != now["sha256"]):
             changed = fingerprint.changes(record["code_fingerprint"], now)

@@ -82,8 +82,10 @@ def analysis(config, results: dict) -> dict:
 def diagnostics_table(config, results: dict) -> dict:
     """Per cell with diagnostics, means over runs at the last phase (and the planning's
     over all decisions): terminal metrics, errors, off-space, how rollouts ended."""
+    from experiments.ablation import cells
+
     table = {}
-    for name, _, k in _cells(config):
+    for name, _, k in cells(config):
         r = results[name]
         if not has_diagnostics(r):
             continue
@@ -106,12 +108,6 @@ def diagnostics_table(config, results: dict) -> dict:
                 np.asarray(r["plan.out_of_bounds"], np.float64).ravel()))
         table[name] = last
     return table
-
-
-def _cells(config):
-    from experiments.ablation import cells
-
-    return cells(config)
 
 
 def decide(criteria: dict) -> dict:

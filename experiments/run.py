@@ -280,8 +280,9 @@ class _Rejected(Exception):
     """A config dataclass refused its values while tyro built it (carries the message)."""
 
 
-def _cli(argv, default):
-    """``tyro.cli`` where a ValueError of a ``__post_init__`` becomes `_Rejected`.
+def _cli(argv, default, description=__doc__):
+    """``tyro.cli`` of ``type(default)`` where a ValueError of a ``__post_init__`` becomes
+    `_Rejected`.
 
     tyro prints such errors in a box and exits; its parse-error hook (tyro._errors,
     private, present in tyro 1.0) lets us report them as one line instead. Without the
@@ -294,14 +295,14 @@ def _cli(argv, default):
 
         on_parse_error, failure = _errors.on_parse_error, _errors.InstantiationFailure
     except (ImportError, AttributeError):  # another tyro: its own error box
-        return tyro.cli(StudyConfig, default=default, args=argv, description=__doc__)
+        return tyro.cli(type(default), default=default, args=argv, description=description)
 
     def hook(event):
         if isinstance(event, failure):
             raise _Rejected(event.message)
 
     with on_parse_error(hook):
-        return tyro.cli(StudyConfig, default=default, args=argv, description=__doc__)
+        return tyro.cli(type(default), default=default, args=argv, description=description)
 
 
 def _qualify(message: str, argv) -> str:
