@@ -71,7 +71,7 @@ def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_mountai
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--env", "cartpole"], "invalid choice"),
+        (["--env", "cartpole"], "unknown env 'cartpole'"),
         (["--preset", "huge"], "invalid choice"),
         (["--bogus", "3"], "Unrecognized options"),
         (["--preset", "smoke", "--dyna.total-steps", "0"],
