@@ -161,15 +161,20 @@ def preset_config(env: str, preset: str) -> StudyConfig:
                                        updates_per_transition=2))
 
 
+def _check_gymnax_preset(env: str, preset: str) -> None:
+    """ValueError for the paper preset on a gymnax env (it has small and smoke only)."""
+    if preset == "paper":
+        raise ValueError(f"the paper preset is the paper's protocol for mountaincar and "
+                         f"acrobot only; use --preset small or smoke for {env}")
+
+
 def _gymnax_preset_config(env: str, preset: str) -> StudyConfig:
     """A gymnax env's ``small`` or ``smoke`` preset: ours, with phases scaled to its
     episode step limit L (small: 10 phases of 8 L real steps, so a 500-step env such as
     CartPole-v1 gets our small preset's 4000-step phases; smoke: 3 phases of L steps)."""
     from rlmeta.envs import make
 
-    if preset == "paper":
-        raise ValueError(f"the paper preset is the paper's protocol for mountaincar and "
-                         f"acrobot only; use --preset small or smoke for {env}")
+    _check_gymnax_preset(env, preset)
     limit = int(make(env)[1].max_steps_in_episode)
     base = preset_config("acrobot", preset)
     phase = 8 * limit if preset == "small" else limit
@@ -256,8 +261,8 @@ def check_env(config: StudyConfig) -> None:
     study's env cannot take (builds the env's params; compiles nothing)."""
     from rlmeta.envs import is_gymnax
 
-    if is_gymnax(config.env) and config.preset == "paper":
-        preset_config(config.env, config.preset)  # raises, naming the valid presets
+    if is_gymnax(config.env):
+        _check_gymnax_preset(config.env, config.preset)
     env, _ = study_env(config, "train")
     study_env(config, "test")
     if config.dyna.project_observations and env.observation_structure is None:

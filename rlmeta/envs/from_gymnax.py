@@ -9,7 +9,8 @@ at construction is refused by name: nothing here may download at run time).
 Semantics (gymnax 1.0): ``step`` is gymnax's ``step_env`` (no auto-reset) with
 ``terminated`` its natural end and ``truncated = state.time >= params.max_steps_in_episode``
 (gymnax's own ``is_truncated``), so `rlmeta.envs.step_autoreset` with a key equals
-gymnax's ``env.step`` with that key, bit for bit (tests/test_gymnax_envs.py). Observations
+gymnax's ``env.step`` with that key, up to float rounding (the two compiled programs fuse
+differently; tests/test_envs_gymnax.py checks every supported env step by step). Observations
 are cast to float32, and the params' ``max_steps_in_episode`` is made static, as in our envs.
 
 Observation structure (for the model-fidelity options): the finite bounds of gymnax's
