@@ -34,19 +34,9 @@ from rlmeta.parallel import host_device_flag
 host_device_flag()
 
 from rlmeta import config_checks as cc  # noqa: E402
-from rlmeta.dyna import DynaConfig  # noqa: E402
+from rlmeta.dyna import MODEL_VARIANTS, DynaConfig  # noqa: E402
 
-# Each variant: the DynaConfig fields it sets (dotted names for the model's), beside as is.
-VARIANTS = {
-    "as-is": {},
-    "projection": {"project_observations": True},
-    "balanced+threshold": {"model.terminal_loss": "balanced",
-                           "model.terminal_threshold": "f1"},
-    "projection+balanced+threshold": {"project_observations": True,
-                                      "model.terminal_loss": "balanced",
-                                      "model.terminal_threshold": "f1"},
-    "known-termination": {"known_termination": True},
-}
+VARIANTS = MODEL_VARIANTS  # each variant's DynaConfig fields (rlmeta.dyna)
 Variant = Literal["as-is", "projection", "balanced+threshold", "projection+balanced+threshold",
                   "known-termination"]
 # Known termination is an upper bound (a deviation from the paper), never a default.
@@ -111,14 +101,7 @@ class AblationConfig:
 
 def variant_config(base: DynaConfig, variant: str) -> DynaConfig:
     """``base`` with the fields of ``variant`` (`VARIANTS`) set."""
-    model = base.model
-    top = {}
-    for name, value in VARIANTS[variant].items():
-        if name.startswith("model."):
-            model = dataclasses.replace(model, **{name[6:]: value})
-        else:
-            top[name] = value
-    return dataclasses.replace(base, model=model, **top)
+    return base.with_model_variant(variant)
 
 
 def cells(config: AblationConfig) -> list[tuple[str, str, int]]:
@@ -153,7 +136,10 @@ def parse(argv) -> AblationConfig:
 
     env = _prescan(argv, "env", ENVS, "acrobot")
     preset = _prescan(argv, "preset", PRESETS, "paper")
-    default = AblationConfig(env=env, preset=preset, dyna=preset_config(env, preset).dyna)
+    # Every variant is applied to the paper's literal model (as-is), whatever the paper
+    # preset's default variant is (rlmeta.dyna.PAPER_MODEL_VARIANT).
+    base = preset_config(env, "paper-literal" if preset == "paper" else preset)
+    default = AblationConfig(env=env, preset=preset, dyna=base.dyna)
     try:
         return _cli(argv, default, __doc__)
     except _Rejected as e:

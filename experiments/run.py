@@ -37,7 +37,7 @@ from typing import Literal
 APPROACHES = ("K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META")
 Approach = Literal["K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META"]
 ENVS = ("mountaincar", "acrobot")
-PRESETS = ("paper", "small", "smoke")
+PRESETS = ("paper", "paper-literal", "small", "smoke")
 
 # One XLA CPU device per core, so a batch of runs is split over the cores
 # (rlmeta.parallel); must happen before jax initialises its backend.
@@ -66,16 +66,18 @@ class StudyConfig:
     structure and goal test; a gymnax env declares its observation space's bounds
     (Acrobot-v1 also its (cos, sin) pairs, MountainCar-v0 its left wall) but no goal test,
     so --dyna.known-termination is refused there. config.json records it."""
-    preset: Literal["paper", "small", "smoke"] = "paper"
-    """Defaults: paper (full protocol; our envs only), small (~20-25 min on 2 cores; the
-    default for a gymnax env), smoke (~1-2 min). A gymnax env's presets scale with its
-    episode step limit."""
+    preset: Literal["paper", "paper-literal", "small", "smoke"] = "paper"
+    """Defaults: paper (full protocol, with the model variant the ablation picked:
+    rlmeta.dyna.PAPER_MODEL_VARIANT; our envs only), paper-literal (full protocol with the
+    paper's literal model), small (~20-25 min on 2 cores; the default for a gymnax env),
+    smoke (~1-2 min). A gymnax env's presets scale with its episode step limit."""
     train_env_params: tuple[str, ...] = ()
     """Overrides of the training env's params, NAME=VALUE ... (e.g. gravity=9.8)."""
     test_env_params: tuple[str, ...] = ()
     """Overrides of the test env's params, NAME=VALUE ... (e.g. gravity=12.0 masspole=0.2)."""
     out: str | None = None
-    """Results directory (default: runs/<env>-<preset>)."""
+    """Results directory (default: runs/<env>-<preset>; the paper presets': see
+    `output_dir`)."""
     stage: Literal["all", "train", "evaluate", "report", "status"] = "all"
     """Which stage(s) to run; ``status`` prints the progress of the study in --out and
     changes nothing (also while the study runs)."""
@@ -120,6 +122,10 @@ class StudyConfig:
 # Fields that do not change results: a resumed command may differ in these.
 _NOT_IDENTITY = ("out", "stage", "progress", "coordinator_address", "num_processes",
                  "process_id", "allow_code_change", "compare_to")
+# Recorded but not compared on resume: a preset is only a set of defaults, and the fields
+# it sets are compared (so --preset paper-literal resumes runs/<env>-paper, recorded under
+# the paper preset before that preset had a model variant).
+_DEFAULTS_ONLY = ("preset",)
 # Evaluation keys use seed + study.EVAL_SEED_OFFSET (1_000_003), and jax.random.PRNGKey
 # keeps 32 bits of a seed: larger seeds would repeat smaller ones.
 MAX_SEED = 2**32 - 1 - 1_000_003
@@ -135,8 +141,8 @@ def preset_config(env: str, preset: str) -> StudyConfig:
     from rlmeta.envs import make
 
     make(env)  # an unknown name: ValueError listing the valid ones
-    if preset == "paper":
-        dyna = DynaConfig.paper(env)
+    if preset in ("paper", "paper-literal"):
+        dyna = DynaConfig.paper(env, literal=preset == "paper-literal")
         return StudyConfig(env=env, preset=preset, dyna=dyna,
                            meta=MetaConfig(batch_size=10, replay_capacity=2000 * dyna.num_phases))
     if preset == "small":
@@ -163,7 +169,7 @@ def preset_config(env: str, preset: str) -> StudyConfig:
 
 def _check_gymnax_preset(env: str, preset: str) -> None:
     """ValueError for the paper preset on a gymnax env (it has small and smoke only)."""
-    if preset == "paper":
+    if preset in ("paper", "paper-literal"):
         raise ValueError(f"the paper preset is the paper's protocol for mountaincar and "
                          f"acrobot only; use --preset small or smoke for {env}")
 
@@ -336,9 +342,22 @@ def parse(argv) -> StudyConfig:
 
 
 def output_dir(config: StudyConfig) -> str:
-    """The results directory: ``--out``, or ``runs/<env>-<preset>``."""
-    return config.out or os.path.join("runs",
-                                      f"{config.env.replace(':', '-')}-{config.preset}")
+    """The results directory: ``--out``, or ``runs/<env>-<preset>``, except for the paper
+    presets: ``runs/<env>-paper`` holds the study of the paper's literal model
+    (paper-literal), and the paper preset's study is ``runs/<env>-paper-<variant>`` for
+    its model variant (`rlmeta.dyna.PAPER_MODEL_VARIANT`; ``runs/<env>-paper`` while that
+    is the literal "as-is")."""
+    from rlmeta.dyna import PAPER_MODEL_VARIANT
+
+    if config.out:
+        return config.out
+    name = config.env.replace(":", "-")
+    if config.preset == "paper-literal" or (config.preset == "paper"
+                                            and PAPER_MODEL_VARIANT == "as-is"):
+        return os.path.join("runs", f"{name}-paper")
+    if config.preset == "paper":
+        return os.path.join("runs", f"{name}-paper-{PAPER_MODEL_VARIANT}")
+    return os.path.join("runs", f"{name}-{config.preset}")
 
 
 def _git(*args) -> str | None:
@@ -416,11 +435,12 @@ def identity_differences(recorded: dict, config, prefix: str = "") -> list[str]:
     matches when ``config`` holds that field's default (the dataclass field default; for
     a nested dataclass the whole default instance), since the study was computed by code
     that behaved as that default does. A recorded field the dataclass no longer has is a
-    difference. Nested configs are compared field by field.
+    difference. Nested configs are compared field by field. The preset is not compared
+    (`_DEFAULTS_ONLY`): the fields it set are.
     """
     differences, names = [], set()
     for field in dataclasses.fields(config):
-        if not prefix and field.name in _NOT_IDENTITY:
+        if not prefix and field.name in _NOT_IDENTITY + _DEFAULTS_ONLY:
             continue
         names.add(field.name)
         value, path = getattr(config, field.name), prefix + field.name
@@ -432,7 +452,8 @@ def identity_differences(recorded: dict, config, prefix: str = "") -> list[str]:
             differences += identity_differences(recorded[field.name], value, path + ".")
         elif recorded[field.name] != _json(value):
             differences.append(path)
-    return differences + [prefix + k for k in recorded if k not in names]
+    return differences + [prefix + k for k in recorded
+                          if k not in names and (prefix or k not in _DEFAULTS_ONLY)]
 
 
 def pending_work(config: StudyConfig, out: str) -> str | None:

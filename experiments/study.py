@@ -34,14 +34,27 @@ TRAIN_CKPT = os.path.join("train", "checkpoint.msgpack")
 EVAL_CKPT = os.path.join("evaluate", "checkpoint.msgpack")
 
 
+# (env, dyna config, meta config, episode limit, batch size) -> (env, dyna, trainer, mesh,
+# jitted play). Training and evaluation in one process (the default --stage all) then
+# trace and compile the metareasoner's `play` once: the env object is the same for both
+# splits (only the params, an argument, differ), so the two programs are one.
+_BUILT: dict = {}
+
+
 def _setup(config, split, batch_size):
+    """``(env, params, dyna, trainer, mesh, play)`` of ``split``; ``play`` is the jitted
+    `trainer.play`, shared by every call with the same static setup."""
     from experiments.run import study_env
 
     env, params = study_env(config, split)
-    dyna = make_dyna(env, config.dyna)
-    mesh = batch_mesh(batch_size)
-    trainer = make_meta_trainer(dyna, config.meta, params.max_steps_in_episode, mesh)
-    return env, params, dyna, trainer, mesh
+    key = (id(env), config.dyna, config.meta, int(params.max_steps_in_episode), batch_size)
+    if key not in _BUILT or _BUILT[key][0] is not env:
+        dyna = make_dyna(env, config.dyna)
+        mesh = batch_mesh(batch_size)
+        trainer = make_meta_trainer(dyna, config.meta, params.max_steps_in_episode, mesh)
+        _BUILT[key] = (env, dyna, trainer, mesh, jax.jit(trainer.play))
+    _, dyna, trainer, mesh, play = _BUILT[key]
+    return env, params, dyna, trainer, mesh, play
 
 
 def _append(records, new):
@@ -105,13 +118,13 @@ def load_train(config, out, trainer):
 def train(config, out):
     """Meta-train for ``config.meta_episodes`` on the train env (paper-train for our envs),
     checkpointing every batch."""
-    _, params, _, trainer, _ = _setup(config, "train", config.meta.batch_size)
+    _, params, _, trainer, _, play = _setup(config, "train", config.meta.batch_size)
     b = config.meta.batch_size
     num_batches = config.meta_episodes // b
     meta, start, records = load_train(config, out, trainer)
     if start >= num_batches:
         return
-    play = jax.jit(trainer.play)  # learn flag traced: evaluation reuses the compilation
+    # The learn flag is traced: the frozen evaluation of META reuses this compilation.
     root = jax.random.PRNGKey(config.seed)
     with tqdm(total=config.meta_episodes, initial=start * b, desc="meta-train", unit="ep",
               disable=not (config.progress and is_main_process()), dynamic_ncols=True) as bar:
@@ -142,7 +155,7 @@ def _heuristic_runner(dyna, mesh):
 def evaluate(config, out):
     """Score every approach with ``eval_runs`` inner runs on the test env (paper-test for
     our envs)."""
-    _, params, dyna, trainer, mesh = _setup(config, "test", config.eval_batch_size)
+    _, params, dyna, trainer, mesh, play = _setup(config, "test", config.eval_batch_size)
     path = os.path.join(out, EVAL_CKPT)
     done = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
     b = config.eval_batch_size
@@ -150,7 +163,7 @@ def evaluate(config, out):
     total = len(config.approaches) * config.eval_runs
     finished = sum(len(np.asarray(done[a]["score"])) for a in done if a in config.approaches)
     root = jax.random.PRNGKey(config.seed + EVAL_SEED_OFFSET)
-    run_heuristic = play = frozen = None
+    run_heuristic = frozen = None
     with tqdm(total=total, initial=finished, desc="evaluate", unit="run",
               disable=not (config.progress and is_main_process()), dynamic_ncols=True) as bar:
         for approach in config.approaches:
@@ -164,7 +177,7 @@ def evaluate(config, out):
                         if next_batch * config.meta.batch_size < config.meta_episodes:
                             raise CheckpointError(
                                 "the metareasoner is not trained yet: run --stage train first")
-                        frozen, play = meta, jax.jit(trainer.play)
+                        frozen = meta
                     episodes = to_host(play(frozen, keys, params, 0.0, False)[1])
                     new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                            **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan.")}

@@ -65,6 +65,25 @@ from rlmeta.model import (VALIDATION_EVERY, Model, ModelConfig, ModelState,
 
 PAPER_TOTAL_STEPS = {"mountaincar": 150_000, "acrobot": 120_000}
 
+# Named sets of the model-fidelity options (the rows of issue 24's ablation): the
+# DynaConfig fields each sets, dotted for the model's (`DynaConfig.with_model_variant`).
+# "as-is" is the paper's literal model; known termination is an upper bound, a deviation
+# from the paper, never a default.
+MODEL_VARIANTS = {
+    "as-is": {},
+    "projection": {"project_observations": True},
+    "balanced+threshold": {"model.terminal_loss": "balanced",
+                           "model.terminal_threshold": "f1"},
+    "projection+balanced+threshold": {"project_observations": True,
+                                      "model.terminal_loss": "balanced",
+                                      "model.terminal_threshold": "f1"},
+    "known-termination": {"known_termination": True},
+}
+# The variant of `DynaConfig.paper` (unless literal): the one the ablation's selection rule
+# picks on paper-train (experiments/ablation.py; runs/ablation-<env>/report.md). It stays
+# "as-is" until both envs' ablations are finished and the rule has been applied.
+PAPER_MODEL_VARIANT = "as-is"
+
 
 @dataclasses.dataclass(frozen=True)
 class DynaConfig:
@@ -138,12 +157,30 @@ class DynaConfig:
         """N / P: the number of phases and of decisions."""
         return self.total_steps // self.phase_steps
 
+    def with_model_variant(self, variant: str) -> "DynaConfig":
+        """This config with the fields of ``variant`` (a `MODEL_VARIANTS` name) set."""
+        if variant not in MODEL_VARIANTS:
+            raise ValueError(f"unknown model variant {variant!r}; valid: "
+                             f"{', '.join(MODEL_VARIANTS)}")
+        model, top = self.model, {}
+        for name, value in MODEL_VARIANTS[variant].items():
+            if name.startswith("model."):
+                model = dataclasses.replace(model, **{name[len("model."):]: value})
+            else:
+                top[name] = value
+        return dataclasses.replace(self, model=model, **top)
+
     @classmethod
-    def paper(cls, env_name: str, **overrides) -> "DynaConfig":
-        """The paper's configuration for ``env_name`` (N = 150k MountainCar, 120k Acrobot)."""
+    def paper(cls, env_name: str, literal: bool = False, **overrides) -> "DynaConfig":
+        """The paper's configuration for ``env_name`` (N = 150k MountainCar, 120k Acrobot),
+        with the model of `PAPER_MODEL_VARIANT`, or the paper's literal model if
+        ``literal``; then ``overrides``."""
         if env_name not in PAPER_TOTAL_STEPS:
             raise ValueError(f"unknown env {env_name!r}; valid: {', '.join(PAPER_TOTAL_STEPS)}")
-        return cls(total_steps=PAPER_TOTAL_STEPS[env_name], **overrides)
+        config = cls(total_steps=PAPER_TOTAL_STEPS[env_name])
+        if not literal:
+            config = config.with_model_variant(PAPER_MODEL_VARIANT)
+        return dataclasses.replace(config, **overrides)
 
 
 @struct.dataclass

@@ -1,4 +1,5 @@
-"""Test-session setup: four XLA CPU devices, so the sharded path runs in the tests.
+"""Test-session setup: four XLA CPU devices, so the sharded path runs in the tests, and
+unoptimised XLA compiles (below).
 
 Must run before jax initialises its backend (conftest is imported before test modules).
 Arrays not explicitly sharded live on device 0, so single-device tests are unaffected.
@@ -10,7 +11,17 @@ import pytest
 
 flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in flags:
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count=4".strip()
+    flags = f"{flags} --xla_force_host_platform_device_count=4"
+# The suite is compile-bound: XLA's backend optimisation is half of a Dyna phase's compile
+# time, and its newer fusion emitters a fifth of the rest. Tests compare our programs with
+# each other, with Gymnasium/gymnax and with closed-form answers, so they compile without
+# both (TEST_COMPILE_FLAGS); the one comparison with numbers recorded at the studies'
+# settings (tests/test_golden.py) compiles its program with helpers.FULL_OPTIMIZATION,
+# which restores XLA's defaults for that jit.
+TEST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+if "xla_backend_optimization_level" not in flags:
+    flags = f"{flags} {TEST_COMPILE_FLAGS}"
+os.environ["XLA_FLAGS"] = flags.strip()
 
 
 @pytest.fixture(scope="session")
@@ -25,9 +36,7 @@ def run_env(tmp_path_factory):
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""),
         # The CLI splits batches over one CPU device per core; fix it at 2 (CI has 2).
-        # The CLI tests check the study's plumbing (outputs, resume, errors), not kernel
-        # numerics (the in-process tests do, fully optimised), so their subprocesses
-        # skip XLA's backend optimisation: ~25% less CPU per smoke study (compile-bound).
-        XLA_FLAGS="--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0",
+        # Unoptimised compiles, as in this process (above).
+        XLA_FLAGS=f"--xla_force_host_platform_device_count=2 {TEST_COMPILE_FLAGS}",
     )
     return env

@@ -22,6 +22,11 @@ def tiny_config(**overrides) -> DynaConfig:
     return DynaConfig(**{**base, **overrides})
 
 
+# XLA's defaults, which the studies compile with: `jax.jit(f,
+# compiler_options=FULL_OPTIMIZATION)` overrides the test session's cheaper compile flags
+# (tests/conftest.py) for one program.
+FULL_OPTIMIZATION = {"xla_backend_optimization_level": 3, "xla_cpu_use_fusion_emitters": True}
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

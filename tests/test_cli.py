@@ -29,9 +29,13 @@ def test_smoke_mountaincar_end_to_end(smoke_mountaincar):
 
 
 def test_resume_after_sigkill_is_exact(run_env, smoke_mountaincar, tmp_path):
-    """Kill the run right after its first checkpoint, resume, compare bit for bit."""
+    """Kill the run right after its first checkpoint, resume, compare bit for bit.
+
+    The training stage only: its checkpoint, byte for byte the uninterrupted study's,
+    is all the evaluation reads of it (the study's other outputs follow from it)."""
     out = str(tmp_path / "killed")
-    args = ["--env", "mountaincar", "--preset", "smoke", "--out", out, "--no-progress"]
+    args = ["--env", "mountaincar", "--preset", "smoke", "--out", out, "--no-progress",
+            "--stage", "train"]
     proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=REPO,
                             env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     first = os.path.join(out, "train", "checkpoint.msgpack")
@@ -41,13 +45,13 @@ def test_resume_after_sigkill_is_exact(run_env, smoke_mountaincar, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
-    assert not os.path.exists(os.path.join(out, "results.json"))
+    assert int(checkpoint.load(first)["next_batch"]) == 1, "killed after its last batch"
     resumed = cli(args, run_env, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    for name in ["results.json", "runs.csv", "phases.csv"]:
-        with open(os.path.join(out, name), "rb") as a, \
-                open(os.path.join(smoke_mountaincar, name), "rb") as b:
-            assert a.read() == b.read(), name
+    assert "meta-batch 1/" not in resumed.stderr + resumed.stdout  # resumed, not redone
+    with open(first, "rb") as a, \
+            open(os.path.join(smoke_mountaincar, "train", "checkpoint.msgpack"), "rb") as b:
+        assert a.read() == b.read()
 
 
 def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_mountaincar, tmp_path):

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import FULL_OPTIMIZATION
+
 from rlmeta import buffer as replay
 from rlmeta import schedules
 from rlmeta.buffer import Transition
@@ -237,8 +239,11 @@ def test_model_early_stopping_is_per_run_under_vmap(compact):
     buf = jax.tree.map(lambda *x: jnp.stack(x), *bufs)
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
     states = jax.vmap(model.init)(keys)
-    train = jax.jit(model.train)
-    batched, info = jax.jit(jax.vmap(model.train))(states, buf, keys)
+    # At the studies' compile settings: batched and single kernels round differently, and
+    # over up to 100 epochs of Adam the tests' cheaper settings let that grow past 1e-6.
+    train = jax.jit(model.train, compiler_options=FULL_OPTIMIZATION)
+    batched, info = jax.jit(jax.vmap(model.train), compiler_options=FULL_OPTIMIZATION)(
+        states, buf, keys)
     epochs = np.asarray(info.epochs)
     assert len(set(epochs.tolist())) > 1, epochs  # they really stop at different epochs
     for i in range(3):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import chex
 import gymnasium
 import gymnax
@@ -31,29 +33,41 @@ def _full_state(name, state):
 def _rollout_ours(name, preset, seed, num_steps):
     """Run our auto-resetting env with random actions; return per-step arrays."""
     env, params = make(name, preset)
-    key = jax.random.PRNGKey(seed)
-    key_reset, key_actions, key_steps = jax.random.split(key, 3)
-    actions = jax.random.randint(key_actions, (num_steps,), 0, env.num_actions)
-    _, state0 = env.reset(key_reset, params)
-
-    def body(state, inputs):
-        key, action = inputs
-        obs, next_state, reward, term, trunc, info = step_autoreset(
-            env, key, state, action, params
-        )
-        out = dict(
-            start=state,
-            final_obs=info["final_observation"],
-            reward=reward,
-            terminated=term,
-            truncated=trunc,
-        )
-        return next_state, out
-
-    _, out = jax.lax.scan(
-        jax.jit(body), state0, (jax.random.split(key_steps, num_steps), actions)
-    )
+    actions, out = _rollout_program(name, preset, num_steps, jax.config.x64_enabled)(
+        jax.random.PRNGKey(seed), params)
     return np.asarray(actions), jax.tree.map(np.asarray, out)
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout_program(name, preset, num_steps, x64):
+    """The jitted rollout of `_rollout_ours` (the seed's key is an argument: one
+    compilation serves every seed; ``x64`` keys the cache by precision)."""
+    env, _ = make(name, preset)
+
+    @jax.jit
+    def rollout(key, params):
+        key_reset, key_actions, key_steps = jax.random.split(key, 3)
+        actions = jax.random.randint(key_actions, (num_steps,), 0, env.num_actions)
+        _, state0 = env.reset(key_reset, params)
+
+        def body(state, inputs):
+            key, action = inputs
+            obs, next_state, reward, term, trunc, info = step_autoreset(
+                env, key, state, action, params
+            )
+            out = dict(
+                start=state,
+                final_obs=info["final_observation"],
+                reward=reward,
+                terminated=term,
+                truncated=trunc,
+            )
+            return next_state, out
+
+        _, out = jax.lax.scan(body, state0, (jax.random.split(key_steps, num_steps), actions))
+        return actions, out
+
+    return rollout
 
 
 @pytest.mark.parametrize("name", ["mountaincar", "acrobot"])
@@ -71,6 +85,7 @@ def test_gymnasium_parity_trajectories(name):
             actions, ours = _rollout_ours(name, "gymnasium", seed, num_steps)
             gym_env.reset(seed=seed)
             new_episode = True
+            gym_obs = []
             for t in range(num_steps):
                 if new_episode:
                     # Feed our sampled start state into Gymnasium.
@@ -78,12 +93,14 @@ def test_gymnasium_parity_trajectories(name):
                     gym_env.reset(seed=seed + 1000 * t)
                     gym_env.unwrapped.state = _full_state(name, start)
                 obs, reward, term, trunc, _ = gym_env.step(int(actions[t]))
-                np.testing.assert_allclose(ours["final_obs"][t], obs, atol=1e-4, rtol=0)
+                gym_obs.append(obs)
                 assert ours["reward"][t] == reward, (seed, t)
                 assert bool(ours["terminated"][t]) == term, (seed, t)
                 assert bool(ours["truncated"][t]) == trunc, (seed, t)
                 new_episode = term or trunc
                 episode_ends += new_episode
+            np.testing.assert_allclose(ours["final_obs"], np.array(gym_obs), atol=1e-4, rtol=0,
+                                       err_msg=f"seed {seed}")
     assert episode_ends >= 2 * NUM_SEEDS
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
-from helpers import tiny_config  # noqa: E402
+from helpers import FULL_OPTIMIZATION, tiny_config  # noqa: E402
 
 from rlmeta.dyna import make_dyna  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
@@ -52,7 +52,9 @@ def golden_batch(mesh=None):
     env, params = make("mountaincar", "paper-train")
     dyna = make_dyna(env, tiny_config())
     keys = jnp.stack([jax.random.PRNGKey(s) for s in SEEDS])
-    run = jax.jit(shard_runs(dyna.run, (0, None, None), mesh))
+    # At the studies' optimisation level: the recorded numbers are theirs (the test
+    # session compiles unoptimised otherwise, whose float rounding differs).
+    run = jax.jit(shard_runs(dyna.run, (0, None, None), mesh), compiler_options=FULL_OPTIMIZATION)
     return run(keys, params, jnp.asarray(ROLLOUT_LENGTHS, jnp.int32))
 
 

@@ -69,7 +69,8 @@ def test_diverged_batch_stops_the_study_and_keeps_the_last_good_checkpoint(
                         "--meta-episodes", "6", "--meta.replay-capacity", "18",
                         "--no-progress"])
     trainer = _FakeTrainer(config.meta.batch_size, config.dyna.num_phases, diverge_at=1)
-    monkeypatch.setattr(study, "_setup", lambda *a: (None, None, None, trainer, None))
+    monkeypatch.setattr(study, "_setup",
+                        lambda *a: (None, None, None, trainer, None, trainer.play))
     code = run.main(["--env", "mountaincar", "--preset", "smoke", "--out", out,
                      "--meta-episodes", "6", "--meta.replay-capacity", "18", "--no-progress",
                      "--stage", "train"])

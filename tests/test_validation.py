@@ -19,7 +19,10 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import checkpoint, fingerprint, run, study
+from experiments import ablation, checkpoint, fingerprint, run, study
+from helpers import REPO
+from rlmeta import dyna as dyna_module
+from rlmeta.dyna import PAPER_TOTAL_STEPS, DynaConfig
 from experiments.lock import LOCK_NAME, LockedError, StudyLock
 
 SMOKE = ["--env", "mountaincar", "--preset", "smoke", "--no-progress"]
@@ -158,6 +161,51 @@ def test_every_preset_validates(env, preset):
     config = run.parse(["--env", env, "--preset", preset])
     assert config == run.preset_config(env, preset)
     run.validate(config)
+
+
+def _recorded(name):
+    with open(os.path.join(REPO, "runs", name, "config.json")) as f:
+        return json.load(f)
+
+
+@pytest.mark.parametrize("env", run.ENVS)
+def test_paper_presets_literal_model_and_model_variant(env, monkeypatch):
+    literal = DynaConfig.paper(env, literal=True)
+    assert literal == DynaConfig(total_steps=PAPER_TOTAL_STEPS[env])  # every option off
+    assert run.preset_config(env, "paper-literal").dyna == literal
+    assert run.preset_config(env, "paper").dyna == literal.with_model_variant(
+        dyna_module.PAPER_MODEL_VARIANT)
+    # The committed literal studies resume under paper-literal (their record predates it).
+    assert run.identity_differences(_recorded(f"{env}-paper")["study"],
+                                    run.parse(["--env", env, "--preset", "paper-literal"])) == []
+    # Once the rule picks a variant, the paper preset is that model, in its own directory;
+    # the literal study, its ablation base and its directory stay as they are.
+    monkeypatch.setattr(dyna_module, "PAPER_MODEL_VARIANT", "projection")
+    config = run.parse(["--env", env])
+    assert config.preset == "paper" and config.dyna.project_observations
+    assert run.output_dir(config) == os.path.join("runs", f"{env}-paper-projection")
+    assert run.identity_differences(_recorded(f"{env}-paper")["study"], config) == [
+        "dyna.project_observations"]
+    literal_config = run.parse(["--env", env, "--preset", "paper-literal"])
+    assert literal_config.dyna == literal
+    assert run.output_dir(literal_config) == os.path.join("runs", f"{env}-paper")
+    assert ablation.parse(["--env", env]).dyna == literal
+    assert DynaConfig.paper(env, project_observations=False) == literal  # overrides last
+
+
+def test_committed_ablation_resumes_on_main():
+    recorded = _recorded("ablation-acrobot")["ablation"]
+    assert run.identity_differences(recorded, ablation.parse(["--env", "acrobot"])) == []
+
+
+def test_model_variants():
+    config = DynaConfig().with_model_variant("projection+balanced+threshold")
+    assert config.project_observations and not config.known_termination
+    assert (config.model.terminal_loss, config.model.terminal_threshold) == ("balanced", "f1")
+    assert DynaConfig().with_model_variant("as-is") == DynaConfig()
+    assert DynaConfig().with_model_variant("known-termination").known_termination
+    with pytest.raises(ValueError, match="unknown model variant 'x'; valid: as-is, projection,"):
+        DynaConfig().with_model_variant("x")
 
 
 @pytest.mark.parametrize("args, message", [
