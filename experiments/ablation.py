@@ -99,11 +99,6 @@ class AblationConfig:
             cc.check_count("rollout-lengths", k, 0, self.dyna.max_rollout_length)
 
 
-def variant_config(base: DynaConfig, variant: str) -> DynaConfig:
-    """``base`` with the fields of ``variant`` (`VARIANTS`) set."""
-    return base.with_model_variant(variant)
-
-
 def cells(config: AblationConfig) -> list[tuple[str, str, int]]:
     """``(name, variant, K)`` of every cell in run order: K = 0 once, then each variant's
     K > 0 cells."""
@@ -227,7 +222,7 @@ def run_cells(config: AblationConfig, out: str) -> None:
             if start >= num_batches:
                 continue
             if variant not in runners:
-                dyna = make_dyna(env, variant_config(config.dyna, variant))
+                dyna = make_dyna(env, config.dyna.with_model_variant(variant))
                 runners[variant] = jax.jit(shard_runs(dyna.run, (0, None, None), mesh))
             run = runners[variant]
             ks = np.full((config.dyna.num_phases,), k, np.int32)

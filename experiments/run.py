@@ -38,6 +38,7 @@ APPROACHES = ("K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META")
 Approach = Literal["K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META"]
 ENVS = ("mountaincar", "acrobot")
 PRESETS = ("paper", "paper-literal", "small", "smoke")
+PAPER_PRESETS = ("paper", "paper-literal")  # the full protocol, our envs only
 
 # One XLA CPU device per core, so a batch of runs is split over the cores
 # (rlmeta.parallel); must happen before jax initialises its backend.
@@ -141,7 +142,7 @@ def preset_config(env: str, preset: str) -> StudyConfig:
     from rlmeta.envs import make
 
     make(env)  # an unknown name: ValueError listing the valid ones
-    if preset in ("paper", "paper-literal"):
+    if preset in PAPER_PRESETS:
         dyna = DynaConfig.paper(env, literal=preset == "paper-literal")
         return StudyConfig(env=env, preset=preset, dyna=dyna,
                            meta=MetaConfig(batch_size=10, replay_capacity=2000 * dyna.num_phases))
@@ -169,7 +170,7 @@ def preset_config(env: str, preset: str) -> StudyConfig:
 
 def _check_gymnax_preset(env: str, preset: str) -> None:
     """ValueError for the paper preset on a gymnax env (it has small and smoke only)."""
-    if preset in ("paper", "paper-literal"):
+    if preset in PAPER_PRESETS:
         raise ValueError(f"the paper preset is the paper's protocol for mountaincar and "
                          f"acrobot only; use --preset small or smoke for {env}")
 
