@@ -80,9 +80,10 @@ MODEL_VARIANTS = {
     "known-termination": {"known_termination": True},
 }
 # The variant of `DynaConfig.paper` (unless literal): the one the ablation's selection rule
-# picks on paper-train (experiments/ablation.py; runs/ablation-<env>/report.md). It stays
-# "as-is" until both envs' ablations are finished and the rule has been applied.
-PAPER_MODEL_VARIANT = "as-is"
+# picked on paper-train (experiments/ablation.py; runs/ablation-<env>/ablation.md): its
+# criterion beats as-is's by more than 2 SE on Acrobot, and no other candidate's mean over
+# both envs is larger.
+PAPER_MODEL_VARIANT = "projection"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from benchmarks import harness, step_cost
+from benchmarks import fidelity_overhead, harness, step_cost
+from rlmeta import dyna as dyna_module
+from rlmeta.dyna import DynaConfig
 
 BENCHMARKS = Path(harness.__file__).resolve().parent
 
@@ -51,6 +53,24 @@ def test_step_cost_tiny_run(tmp_path):
         assert len(rec[name]["seconds"]) == 2
         assert rec[name]["best_s"] <= rec[name]["median_s"]
         assert rec[name]["compile_s"] > 0 and rec[name]["us_per_run"] > 0
+
+
+def test_fidelity_overhead_times_the_literal_model_and_the_paper_default(monkeypatch):
+    literal = DynaConfig.paper("acrobot", literal=True)
+    monkeypatch.setattr(fidelity_overhead, "PAPER_MODEL_VARIANT", "projection")
+    timed = fidelity_overhead.variants(literal)
+    assert list(timed) == ["as-is", "no-diagnostics", "projection+balanced+threshold",
+                           "known-termination", "projection"]
+    assert list(fidelity_overhead.variants(literal, ["projection"])) == ["as-is", "projection"]
+    assert timed["as-is"] == literal == fidelity_overhead.base_config("acrobot", quick=False)
+    assert timed["projection"] == literal.with_model_variant("projection") != literal
+    assert not timed["no-diagnostics"].diagnostics and literal.diagnostics
+    # A default that is already timed is not timed twice.
+    monkeypatch.setattr(fidelity_overhead, "PAPER_MODEL_VARIANT", "known-termination")
+    assert len(fidelity_overhead.variants(literal)) == 4
+    # The base stays literal whatever the paper preset's default is.
+    monkeypatch.setattr(dyna_module, "PAPER_MODEL_VARIANT", "projection")
+    assert fidelity_overhead.base_config("acrobot", quick=False) == literal
 
 
 def test_scripts_patch_no_path_and_import_only_the_harness():

@@ -193,9 +193,26 @@ def test_paper_presets_literal_model_and_model_variant(env, monkeypatch):
     assert DynaConfig.paper(env, project_observations=False) == literal  # overrides last
 
 
-def test_committed_ablation_resumes_on_main():
-    recorded = _recorded("ablation-acrobot")["ablation"]
-    assert run.identity_differences(recorded, ablation.parse(["--env", "acrobot"])) == []
+def test_paper_model_variant_is_the_committed_ablations_pick():
+    """`PAPER_MODEL_VARIANT` is what the selection rule picks from the finished, committed
+    ablations of both envs (recomputed here from their checkpoints)."""
+    from experiments import ablation_report
+
+    criteria = {}
+    for env in run.ENVS:
+        config = ablation.parse(["--env", env])
+        out = os.path.join(REPO, "runs", f"ablation-{env}")
+        assert ablation.pending(config, out) == [], env
+        criteria[env] = ablation_report.analysis(config, ablation.load_results(out))["variants"]
+    decision = ablation_report.decide(criteria)
+    assert decision["chosen"] == dyna_module.PAPER_MODEL_VARIANT != ablation.BASELINE
+    assert decision["beats_as_is_on"]
+
+
+@pytest.mark.parametrize("env", run.ENVS)
+def test_committed_ablation_resumes_on_main(env):
+    recorded = _recorded(f"ablation-{env}")["ablation"]
+    assert run.identity_differences(recorded, ablation.parse(["--env", env])) == []
 
 
 def test_model_variants():
@@ -567,7 +584,7 @@ def test_legacy_config_without_fingerprint(tmp_path, capsys, monkeypatch, stages
     assert "code_fingerprint" not in legacy and legacy["git_commit"]
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(legacy, f)
-    paper = ["--env", "acrobot", "--preset", "paper", "--out", out, "--no-progress"]
+    paper = ["--env", "acrobot", "--preset", "paper-literal", "--out", out, "--no-progress"]
     monkeypatch.setattr(run, "_git_clean_at", lambda commit: False)
     assert run.main(paper) == 2  # same study (identity matches), other code: refused
     err = capsys.readouterr().err
