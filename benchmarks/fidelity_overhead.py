@@ -122,13 +122,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--quick", action="store_true", help="tiny config, scratch output")
     ap.add_argument("--variants", nargs="+", default=None, metavar="NAME",
-                    help="time only these (as-is is always timed); valid: no-diagnostics, "
-                         f"{', '.join(MODEL_VARIANTS)}")
+                    choices=["no-diagnostics", *MODEL_VARIANTS],
+                    help="time only these (as-is is always timed): %(choices)s")
     args = ap.parse_args(argv)
-    valid = ["no-diagnostics", *MODEL_VARIANTS]
-    for name in args.variants or []:
-        if name not in valid:
-            ap.error(f"--variants: unknown variant {name!r}; valid: {', '.join(valid)}")
     harness.require_positive(ap, args, "batch_size", "repeats")
     if args.quick and args.out == harness.RESULTS / "fidelity_overhead.json":
         args.out = harness.SCRATCH / "fidelity_overhead.json"

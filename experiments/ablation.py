@@ -6,8 +6,8 @@
     python -m experiments.ablation --help                   # every option
 
 Fixed K at every decision, K in ``--rollout-lengths`` (0, 16, 32), crossed with the fidelity
-variants (`VARIANTS`), on the env's ``paper-train`` preset with seeds no study uses
-(``--seed``; the studies use 0 and 0 + 1,000,003). Every cell runs the same ``--runs`` seeds
+variants (`rlmeta.dyna.MODEL_VARIANTS`), on the env's ``paper-train`` preset with seeds no
+study uses (``--seed``; the studies use 0 and 0 + 1,000,003). Every cell runs the same ``--runs`` seeds
 (paired). K = 0 runs once: no fidelity option changes a K = 0 run's agent or score
 (tests/test_ablation.py checks it), so its scores pair with every variant.
 
@@ -36,9 +36,8 @@ host_device_flag()
 from rlmeta import config_checks as cc  # noqa: E402
 from rlmeta.dyna import MODEL_VARIANTS, DynaConfig  # noqa: E402
 
-VARIANTS = MODEL_VARIANTS  # each variant's DynaConfig fields (rlmeta.dyna)
-Variant = Literal["as-is", "projection", "balanced+threshold", "projection+balanced+threshold",
-                  "known-termination"]
+# The variant names, from rlmeta.dyna's table (one list for the CLI and the library).
+Variant = Literal[tuple(MODEL_VARIANTS)]
 # Known termination is an upper bound (a deviation from the paper), never a default.
 NOT_CANDIDATES = ("known-termination",)
 BASELINE = "as-is"
@@ -73,7 +72,7 @@ class AblationConfig:
     """Runs per vmapped batch (one checkpoint each); divides runs."""
     rollout_lengths: tuple[int, ...] = (0, 16, 32)
     """The fixed K of the cells (K at every decision)."""
-    variants: tuple[Variant, ...] = tuple(VARIANTS)
+    variants: tuple[Variant, ...] = tuple(MODEL_VARIANTS)
     """The fidelity variants (as-is first: the baseline)."""
     progress: bool = True
     """Show a progress bar."""
@@ -169,7 +168,7 @@ def prepare(config: AblationConfig, out: str) -> None:
     import jax
 
     record = {"ablation": identity(config), "rule": RULE, "cells": [c[0] for c in cells(config)],
-              "variants": {v: VARIANTS[v] for v in config.variants},
+              "variants": {v: MODEL_VARIANTS[v] for v in config.variants},
               "env_preset": "paper-train", "versions": {"jax": jax.__version__},
               "git_commit": _git_commit(), "code_fingerprint": now,
               "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
