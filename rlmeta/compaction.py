@@ -1,4 +1,7 @@
-"""A while-loop that, under `jax.vmap`, steps only the lanes still going.
+"""Control flow that, under `jax.vmap`, does the work only of the lanes that need it.
+
+`while_loop` steps only the lanes still going; `cond` (at the end) skips a branch that no
+lane takes.
 
 A plain ``vmap`` of `jax.lax.while_loop` runs one loop until the *slowest* lane stops and
 masks the stopped ones: a batch of B lanes pays for ``B * max(iterations)`` bodies. The
@@ -109,3 +112,38 @@ def while_loop(cond_fun: Callable[[Any], jax.Array], body_fun: Callable[[Any, An
     rule = jax.custom_batching.custom_vmap(loop)
     rule.def_vmap(batched_rule)
     return rule(context, init_val)
+
+
+def cond(pred: jax.Array, true_fun: Callable[[Any], Any], false_fun: Callable[[Any], Any],
+         operand: Any):
+    """``true_fun(operand) if pred else false_fun(operand)`` for one lane.
+
+    Without vmap it is `jax.lax.cond`. Under `jax.vmap` with a batched ``pred``, a plain
+    `jax.lax.cond` becomes a select that computes both branches for every lane; here the
+    batch runs ``false_fun`` alone when no lane's ``pred`` holds, and the select of both
+    otherwise. Per lane the result is the plain vmap's bit for bit (the same select where
+    a lane takes ``true_fun``; where none does, the select would return ``false_fun``'s
+    values, which is what is returned). Use it where ``false_fun`` is cheap and whole
+    batches often skip ``true_fun`` (the planning of a batch whose K are all 0).
+    """
+
+    def plain(pred, operand):
+        return jax.lax.cond(pred, true_fun, false_fun, operand)
+
+    def batched_rule(axis_size: int, in_batched, pred, operand):
+        pred_batched, operand_batched = in_batched
+        operand = jax.tree.map(
+            lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
+            operand_batched, operand)
+        skip = lambda operand: jax.vmap(false_fun)(operand)
+        if not pred_batched:  # one branch for the whole batch, as the plain vmap does
+            out = jax.lax.cond(pred, jax.vmap(true_fun), skip, operand)
+            return out, jax.tree.map(lambda _: True, out)
+        both = lambda operand: tree.select(pred, jax.vmap(true_fun)(operand),
+                                           jax.vmap(false_fun)(operand))
+        out = jax.lax.cond(jnp.any(pred), both, skip, operand)
+        return out, jax.tree.map(lambda _: True, out)
+
+    rule = jax.custom_batching.custom_vmap(plain)
+    rule.def_vmap(batched_rule)
+    return rule(pred, operand)

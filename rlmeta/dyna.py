@@ -16,8 +16,9 @@ after it sets K, and `plan(state, K)` runs the P synthetic steps of rollouts of 
 from the model. `run(key, env_params, rollout_lengths)` is a scan over the decisions.
 
 K is a traced value: runs with different K (0 included) share one compiled function
-under `vmap`. Pass K unbatched (``in_axes=None``) when every run uses the same K; then the
-planning `lax.cond` stays a real branch and a K = 0 batch skips the synthetic work.
+under `vmap`. A batch whose K are all 0 skips the synthetic work, whether K is passed
+unbatched (``in_axes=None``: the planning `lax.cond` stays a real branch) or per run
+(`rlmeta.compaction.cond`).
 K is clipped to ``[0, config.max_rollout_length]``, the one cap on K (schedules, the
 meta-MDP and the report take it from the config); `PlanStats` records the K used.
 
@@ -43,6 +44,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from rlmeta import buffer as replay
+from rlmeta import compaction
 from rlmeta import config_checks as cc
 from rlmeta import diagnostics as diag
 from rlmeta import episodes
@@ -383,8 +385,9 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
         completed) the agent is unchanged and D' is left empty.
         """
         k = jnp.clip(jnp.asarray(rollout_length, jnp.int32), 0, max_k)
-        # Branch on K alone: when the caller passes K unbatched, the cond survives vmap and
-        # a K = 0 batch skips all synthetic work. `phase` is per-run (batched), so "no
+        # Branch on K alone: a batch whose K are all 0 skips all synthetic work, whether
+        # the caller passes K unbatched (the cond survives vmap) or per run (the
+        # metareasoner's K: `compaction.cond`). `phase` is per-run (batched), so "no
         # model yet" only masks the result inside the branch.
         has_model = state.phase > 0
         key, plan_key = jax.random.split(state.key)
@@ -445,7 +448,7 @@ def make_dyna(env: Environment, config: DynaConfig) -> Dyna:
                     tree.select(has_model, synthetic, empty),
                     jnp.where(has_model, ends, no_ends))
 
-        agent, synthetic, ends = jax.lax.cond(
+        agent, synthetic, ends = compaction.cond(
             k > 0, rollouts, lambda operand: operand, (state.agent, state.synthetic, no_ends)
         )
         state = state.replace(agent=agent, synthetic=synthetic, key=key)

@@ -1,4 +1,5 @@
-"""`rlmeta.compaction.while_loop` on a toy loop against the plain vmap, and `rlmeta.tree`."""
+"""`rlmeta.compaction.while_loop` and `cond` on toy functions against the plain vmap, and
+`rlmeta.tree`."""
 
 from __future__ import annotations
 
@@ -56,6 +57,51 @@ def test_unbatched_arguments_are_broadcast():
     shared = jax.jit(jax.vmap(run, in_axes=(None, 0)))(jnp.float32(1.5), starts)
     each = jax.jit(jax.vmap(run))(jnp.full((3,), 1.5), starts)
     chex.assert_trees_all_equal(shared, each)
+
+
+def _costly(x):
+    """A branch whose runs are counted (a host callback runs only where it executes)."""
+    jax.debug.callback(lambda: _CALLS.append(1))
+    return {"a": jnp.sin(x["a"]) * 3.0 + x["b"], "b": x["b"] - 1.0}
+
+
+def _cheap(x):
+    return {"a": x["a"] + 0.5, "b": x["b"]}
+
+
+_CALLS: list = []
+
+
+@pytest.mark.parametrize("preds", [[True, False, True], [False, False, False],
+                                   [True, True, True]], ids=["mixed", "none", "all"])
+@pytest.mark.parametrize("jit", [False, True], ids=["eager", "jit"])
+def test_cond_equals_plain_vmap_and_skips_a_branch_no_lane_takes(preds, jit):
+    pred = jnp.asarray(preds)
+    operand = {"a": jnp.linspace(-1.0, 1.0, 3, dtype=jnp.float32),
+               "b": jnp.arange(3, dtype=jnp.float32)}
+    ours = jax.vmap(lambda p, x: compaction.cond(p, _costly, _cheap, x))
+    plain = jax.vmap(lambda p, x: jax.lax.cond(p, _costly, _cheap, x))
+    if jit:
+        ours, plain = jax.jit(ours), jax.jit(plain)
+    expected = jax.block_until_ready(plain(pred, operand))
+    _CALLS.clear()
+    got = jax.block_until_ready(ours(pred, operand))
+    jax.effects_barrier()
+    chex.assert_trees_all_equal(got, expected)  # bit for bit
+    assert bool(len(_CALLS)) == any(preds)  # the costly branch ran only if a lane takes it
+    for i in range(3):  # and each lane is the unbatched cond's answer
+        solo = compaction.cond(pred[i], _costly, _cheap, jax.tree.map(lambda x: x[i], operand))
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[i], got), solo, rtol=1e-6)
+
+
+def test_cond_broadcasts_an_unbatched_predicate_or_operand():
+    operand = {"a": jnp.float32(0.25), "b": jnp.float32(2.0)}
+    batched = {"a": jnp.asarray([0.25, -0.5]), "b": jnp.asarray([2.0, 3.0])}
+    got = jax.vmap(lambda p: compaction.cond(p, _costly, _cheap, operand))(jnp.asarray([True, False]))
+    chex.assert_trees_all_close(jax.tree.map(lambda x: x[0], got), _costly(operand))
+    chex.assert_trees_all_close(jax.tree.map(lambda x: x[1], got), _cheap(operand))
+    got = jax.vmap(lambda x: compaction.cond(jnp.bool_(False), _costly, _cheap, x))(batched)
+    chex.assert_trees_all_equal(got, jax.vmap(_cheap)(batched))
 
 
 def test_config_validation():

@@ -224,9 +224,11 @@ def test_evaluate_is_the_greedy_policy(mountaincar):
     assert got == float(evaluate(state, key, episodes))
 
 
-def test_unbatched_k_keeps_planning_a_real_branch(mountaincar):
-    """K passed unbatched keeps the planning cond (a K = 0 batch skips the synthetic
-    work); a batched K turns it into a select that computes both branches."""
+def test_planning_keeps_a_real_branch_for_unbatched_and_per_run_k(mountaincar):
+    """A batch whose K are all 0 skips the synthetic work: K passed unbatched keeps the
+    planning cond under vmap, and K per run (the metareasoner's) keeps one too
+    (`compaction.cond`), where a plain `lax.cond` would become a select that computes
+    both branches (`tests/test_compaction.py` checks the skip and the bits)."""
     env, params = mountaincar
     dyna = make_dyna(env, tiny_config())
     states = jax.vmap(dyna.init, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2),
@@ -237,4 +239,4 @@ def test_unbatched_k_keeps_planning_a_real_branch(mountaincar):
     unbatched = jax.jit(jax.vmap(dyna.plan, in_axes=(0, None))).lower(states, 0).compile(fast)
     batched = jax.jit(jax.vmap(dyna.plan)).lower(states, jnp.zeros(2, jnp.int32)).compile(fast)
     assert "conditional" in unbatched.as_text()
-    assert "conditional" not in batched.as_text()
+    assert "conditional" in batched.as_text()
