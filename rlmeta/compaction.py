@@ -125,25 +125,43 @@ def cond(pred: jax.Array, true_fun: Callable[[Any], Any], false_fun: Callable[[A
     a lane takes ``true_fun``; where none does, the select would return ``false_fun``'s
     values, which is what is returned). Use it where ``false_fun`` is cheap and whole
     batches often skip ``true_fun`` (the planning of a batch whose K are all 0).
+
+    The branches may close over batched values: each is traced to a jaxpr and its
+    captured values pass through the batching rule as explicit arguments (a
+    `jax.custom_batching.custom_vmap` function may not close over batched tracers).
     """
+    true_jaxpr, out_shape = jax.make_jaxpr(true_fun, return_shape=True)(operand)
+    false_jaxpr = jax.make_jaxpr(false_fun)(operand)
+    out_tree = jax.tree.structure(out_shape)
 
-    def plain(pred, operand):
-        return jax.lax.cond(pred, true_fun, false_fun, operand)
+    def branch(jaxpr):
+        def run(operand, consts):
+            out = jax.core.eval_jaxpr(jaxpr.jaxpr, consts, *jax.tree.leaves(operand))
+            return jax.tree.unflatten(out_tree, out)
+        return run
 
-    def batched_rule(axis_size: int, in_batched, pred, operand):
-        pred_batched, operand_batched = in_batched
+    run_true, run_false = branch(true_jaxpr), branch(false_jaxpr)
+
+    def plain(pred, operand, true_consts, false_consts):
+        return jax.lax.cond(pred, lambda op: run_true(op, true_consts),
+                            lambda op: run_false(op, false_consts), operand)
+
+    def batched_rule(axis_size: int, in_batched, pred, operand, true_consts, false_consts):
+        pred_batched, operand_batched, true_batched, false_batched = in_batched
         operand = jax.tree.map(
             lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
             operand_batched, operand)
-        skip = lambda operand: jax.vmap(false_fun)(operand)
+        axes = lambda flags: [0 if batched else None for batched in flags]
+        true_vmapped = lambda op: jax.vmap(run_true, (0, axes(true_batched)))(op, true_consts)
+        false_vmapped = lambda op: jax.vmap(run_false, (0, axes(false_batched)))(
+            op, false_consts)
         if not pred_batched:  # one branch for the whole batch, as the plain vmap does
-            out = jax.lax.cond(pred, jax.vmap(true_fun), skip, operand)
+            out = jax.lax.cond(pred, true_vmapped, false_vmapped, operand)
             return out, jax.tree.map(lambda _: True, out)
-        both = lambda operand: tree.select(pred, jax.vmap(true_fun)(operand),
-                                           jax.vmap(false_fun)(operand))
-        out = jax.lax.cond(jnp.any(pred), both, skip, operand)
+        both = lambda op: tree.select(pred, true_vmapped(op), false_vmapped(op))
+        out = jax.lax.cond(jnp.any(pred), both, false_vmapped, operand)
         return out, jax.tree.map(lambda _: True, out)
 
     rule = jax.custom_batching.custom_vmap(plain)
     rule.def_vmap(batched_rule)
-    return rule(pred, operand)
+    return rule(pred, operand, list(true_jaxpr.consts), list(false_jaxpr.consts))

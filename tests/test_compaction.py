@@ -104,6 +104,23 @@ def test_cond_broadcasts_an_unbatched_predicate_or_operand():
     chex.assert_trees_all_equal(got, jax.vmap(_cheap)(batched))
 
 
+def test_cond_branches_may_close_over_batched_values():
+    # dyna.plan's rollouts read the run's buffers and model from the enclosing scope
+    pred = jnp.asarray([True, False, True, False])
+    scale = jnp.asarray([1.5, -2.0, 0.5, 3.0])
+    steps = jnp.asarray([1, 2, 3, 4], jnp.int32)
+    x = jnp.linspace(0.0, 1.0, 4, dtype=jnp.float32)
+
+    def lane(fn, p, s, n, x):
+        return fn(p, lambda v: v * s + n.astype(jnp.float32), lambda v: v - s, x)
+
+    ours = jax.jit(jax.vmap(lambda p, s, n, x: lane(compaction.cond, p, s, n, x)))
+    plain = jax.jit(jax.vmap(lambda p, s, n, x: lane(jax.lax.cond, p, s, n, x)))
+    chex.assert_trees_all_equal(ours(pred, scale, steps, x), plain(pred, scale, steps, x))
+    none = jnp.zeros_like(pred)
+    chex.assert_trees_all_equal(ours(none, scale, steps, x), x - scale)
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="compaction.lanes"):
         CompactionConfig(lanes=0)
