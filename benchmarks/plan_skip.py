@@ -1,0 +1,86 @@
+"""What planning costs under per-run K: one `dyna.plan` of B runs, K all 0 against mixed.
+
+In meta play and in the study's evaluation K is passed per run (batched), where a plain
+`jax.lax.cond` on ``K > 0`` becomes a select that computes the P synthetic steps for
+every run. `rlmeta.compaction.cond` keeps a real branch: a batch whose K are all 0 skips
+the synthetic work. This times one compiled ``jit(vmap(dyna.plan))`` of ``--batch-size``
+paper-budget runs on ``paper-train`` after one phase, with K all 0 (the K = 0 heuristic,
+and a meta-episode's first decision, where K starts at 0), K mixed 0/16 and K all 16.
+Compile apart; one warm-up call, then ``--repeats`` timed calls per case in interleaved
+rounds, each ended with `block_until_ready`.
+
+    python -m benchmarks.plan_skip --env acrobot          # ~3 min
+    python -m benchmarks.plan_skip --quick                # tiny smoke run (scratch out)
+
+Run it on two revisions to compare them (the JSON names the commit). Writes
+``benchmarks/results/plan_skip_<env>.json`` (``--quick``: under the temp dir).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from benchmarks import harness
+
+harness.host_devices(default=1)
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rlmeta.dyna import DynaConfig, make_dyna  # noqa: E402
+from rlmeta.envs import make  # noqa: E402
+
+MIXED_K = 16
+
+
+def main(argv=None) -> dict:
+    ap = harness.parser(__doc__, "plan_skip", repeats=3)
+    ap.add_argument("--env", choices=["acrobot", "mountaincar"], default="acrobot")
+    ap.add_argument("--batch-size", type=int, default=8, help="vmapped runs (even)")
+    ap.add_argument("--quick", action="store_true",
+                    help="tiny budget (100-step phases), 2 runs, 1 repeat")
+    args = ap.parse_args(argv)
+    harness.require_positive(ap, args, "batch_size", "repeats")
+    if args.batch_size % 2:
+        ap.error("--batch-size must be even (the mixed case is half 0, half 16)")
+    phase_steps = 100 if args.quick else 10_000
+    if args.quick:
+        args.batch_size, args.repeats = 2, 1
+        if args.out == harness.RESULTS / "plan_skip.json":
+            args.out = Path(tempfile.gettempdir()) / "rlmeta-bench" / "plan_skip.json"
+    elif args.out == harness.RESULTS / "plan_skip.json":
+        args.out = harness.RESULTS / f"plan_skip_{args.env}.json"
+
+    env, params = make(args.env, "paper-train")
+    config = DynaConfig.paper(args.env, total_steps=2 * phase_steps, phase_steps=phase_steps,
+                              curve_eval_episodes=0)
+    dyna = make_dyna(env, config)
+    keys = jax.random.split(jax.random.PRNGKey(0), args.batch_size)
+    state = jax.jit(jax.vmap(dyna.init, (0, None)))(keys, params)
+    state, _ = jax.block_until_ready(jax.jit(jax.vmap(dyna.phase))(state))  # a model exists
+
+    half = args.batch_size // 2
+    cases = {"all_0": np.zeros(args.batch_size, np.int32),
+             "mixed_0_16": np.array([0, MIXED_K] * half, np.int32),
+             "all_16": np.full(args.batch_size, MIXED_K, np.int32)}
+    compile_s, plan = harness.compile_timed(jax.jit(jax.vmap(dyna.plan)), state,
+                                            jnp.asarray(cases["all_0"]))
+    timings = harness.time_interleaved(
+        {name: (plan, (state, jnp.asarray(k))) for name, k in cases.items()}, args.repeats)
+    rows = {}
+    for name, timing in timings.items():
+        timing.pop("result")
+        rows[name] = timing
+        print(f"{args.env} B={args.batch_size} K {name:>10}: best {timing['best_s']:.3f} s, "
+              f"median {timing['median_s']:.3f} s", flush=True)
+    ratio = rows["all_0"]["best_s"] / rows["all_16"]["best_s"]
+    print(f"compile {compile_s:.1f} s; all-0 / all-16 = {ratio:.4f}")
+    return harness.write(args.out, "plan_skip", args, env=args.env,
+                         batch_size=args.batch_size, phase_steps=phase_steps,
+                         compile_s=compile_s, cases=rows, all_0_over_all_16=ratio)
+
+
+if __name__ == "__main__":
+    main()
