@@ -142,6 +142,56 @@ def analysis_markdown(env: str, stats: dict) -> str:
     return text
 
 
+# The paper's words on its learned schedules (Fig. 1b, 1d), on the test environments.
+PAPER_SCHEDULE = {
+    "mountaincar": "Fig. 1b: similar to INC-DEC, with greater variance",
+    "acrobot": "Fig. 1d: lower values for the most part, ultimately switching to "
+               "model-free learning (K = 0)",
+}
+HEURISTIC_SCHEDULES = ("K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC")
+
+
+def schedule(results: dict) -> dict | None:
+    """META's K schedule on the evaluation runs, against the heuristic schedules.
+
+    Per decision: mean and SD of K over runs and the fraction of runs at K = 0; overall:
+    mean K, the decision where mean K peaks, and each scored heuristic's mean absolute
+    difference from META's mean K per decision (``distance``; ``nearest`` is the
+    smallest). None without META runs.
+    """
+    if "META" not in results:
+        return None
+    ks = np.asarray(results["META"]["rollout_lengths"], np.float64)  # [runs, decisions]
+    mean = ks.mean(axis=0)
+    distance = {a: float(np.abs(mean - np.asarray(results[a]["rollout_lengths"],
+                                                  np.float64).mean(axis=0)).mean())
+                for a in HEURISTIC_SCHEDULES if a in results}
+    return {"mean": mean.tolist(), "sd": ks.std(axis=0).tolist(),
+            "at_zero": (ks == 0).mean(axis=0).tolist(), "overall_mean": float(mean.mean()),
+            "peak_decision": int(np.argmax(mean)) + 1, "distance": distance,
+            "nearest": min(distance, key=distance.get) if distance else None}
+
+
+def schedule_markdown(env: str, sched: dict) -> str:
+    """`schedule` as markdown: the per-decision table, the distances, the paper's words."""
+    n = len(sched["mean"])
+    text = ("| decision | " + " | ".join(str(i + 1) for i in range(n)) + " |\n|---|"
+            + "---|" * n + "\n| mean K | " + " | ".join(f"{m:.1f}" for m in sched["mean"])
+            + " |\n| SD | " + " | ".join(f"{v:.1f}" for v in sched["sd"])
+            + " |\n| runs at K = 0 | " + " | ".join(_percent(z) for z in sched["at_zero"])
+            + " |\n")
+    if sched["distance"]:
+        text += ("\nMean |K_META - K_heuristic| over decisions: " + ", ".join(
+            f"{a} {d:.1f}" for a, d in sorted(sched["distance"].items(), key=lambda x: x[1]))
+            + f". Nearest: {sched['nearest']}.")
+    text += (f" Mean K {sched['overall_mean']:.1f}, peaking at decision "
+             f"{sched['peak_decision']}; at the last decision {_percent(sched['at_zero'][-1])}"
+             " of runs use K = 0.\n")
+    if env in PAPER_SCHEDULE:
+        text += f"\nThe paper's learned schedule on {env}: {PAPER_SCHEDULE[env]}.\n"
+    return text
+
+
 def comparison(before: dict, after: dict, approaches) -> dict:
     """Per approach scored in both studies' evaluations (``{approach: {"score": [...]}}``):
     n, mean and SE of each, the difference after - before, its SE and whether it is
@@ -313,8 +363,10 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     table = table_markdown(config.env, results, approaches)
     summary = {a: dict(zip(("mean", "se"), mean_se(results[a]["score"]))) for a in approaches}
     stats = analysis(config.env, results, approaches)
+    sched = schedule(results)
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
         "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
+        "meta_schedule": sched,
         "paper": PAPER_TABLE.get(config.env),
         "runs": {a: _jsonable(results[a]) for a in approaches},
         "meta_training": _jsonable(train_records) if train_records else None,
@@ -357,6 +409,8 @@ def write_all(config, out: str, results: dict, train_records) -> None:
           f"`{labels[1]}` (mean ± SE over runs; {d.final_eval_episodes} episodes each) after "
           f"{d.total_steps} real steps, {config.meta_episodes} meta-training episodes."
           f"{paper}\n\n{table}\n## Analysis\n\n{analysis_markdown(config.env, stats)}\n"
+          + (f"## META's K schedule (`{labels[1]}`)\n\n{schedule_markdown(config.env, sched)}\n"
+             if sched else "")
           + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
     atomic_write_text(os.path.join(out, "results.md"), md)
     print(table)

@@ -100,3 +100,22 @@ def test_results_table_of_two_studies(tmp_path, capsys):
     assert lines[4].startswith("| MountainCar, ours (n = 100, 150k steps")
     assert results_table.main([str(tmp_path / "none")]) == 2
     assert "results.json is missing" in capsys.readouterr().err
+
+
+def test_meta_schedule_against_the_heuristics():
+    inc_dec = np.array([0, 8, 16, 8, 0])
+    meta = np.stack([inc_dec + 2, inc_dec - 2 * (inc_dec > 0), inc_dec])  # 3 runs
+    results = {"K=0": {"rollout_lengths": np.zeros((4, 5))},
+               "K=16": {"rollout_lengths": np.full((4, 5), 16)},
+               "INC-DEC": {"rollout_lengths": np.tile(inc_dec, (4, 1))},
+               "META": {"rollout_lengths": meta}}
+    sched = report.schedule(results)
+    np.testing.assert_allclose(sched["mean"], [2 / 3, 8, 16, 8, 2 / 3])
+    np.testing.assert_allclose(sched["sd"], meta.std(axis=0))
+    np.testing.assert_allclose(sched["at_zero"], [2 / 3, 0, 0, 0, 2 / 3])
+    assert sched["peak_decision"] == 3 and sched["nearest"] == "INC-DEC"
+    np.testing.assert_allclose(sched["distance"]["INC-DEC"], (2 / 3 + 2 / 3) / 5)
+    np.testing.assert_allclose(sched["distance"]["K=0"], np.mean(sched["mean"]))
+    text = report.schedule_markdown("mountaincar", sched)
+    assert "Nearest: INC-DEC." in text and "similar to INC-DEC" in text
+    assert report.schedule({"K=0": results["K=0"]}) is None
