@@ -8,6 +8,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from benchmarks import fidelity_overhead, harness, step_cost
 from rlmeta import dyna as dyna_module
@@ -40,6 +41,23 @@ def test_harness_times_and_writes(tmp_path):
     assert env["versions"]["jax"] == jax.__version__
     assert saved["compile_s"] == compile_s and saved["timing"]["best_s"] == timing["best_s"]
     assert saved["peak_rss_mb"] > 0
+
+
+def test_plan_skip_counts_the_all_zero_shards_of_a_study(tmp_path):
+    from benchmarks import plan_skip
+    from experiments import checkpoint
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"study": {"meta": {"batch_size": 4}, "eval_batch_size": 4}}))
+    # 8 meta-episodes (2 batches, shards of 2 runs) x 3 decisions
+    ks = np.zeros((8, 3), np.int32)
+    ks[0, 0] = 1  # shard 0, decision 1 plans
+    ks[5, :] = 16  # shard 2 plans at every decision
+    checkpoint.save(str(tmp_path / "train" / "checkpoint.msgpack"),
+                    {"records": {"rollout_lengths": ks}, "next_batch": 2})
+    shares = plan_skip.all_zero_shares(str(tmp_path), devices=2)
+    assert shares == {"meta_training": (12 - 1 - 3) / 12, "meta_evaluation": None}
 
 
 def test_step_cost_tiny_run(tmp_path):
