@@ -84,6 +84,15 @@ def _trajectory(env, params, num_steps=60):
     return np.stack(out)
 
 
+def test_one_env_object_per_name():
+    # A study's train and test splits then share one trace and compiled program
+    # (experiments.study caches its jitted functions per env object).
+    env, params = make("gymnax:CartPole-v1")
+    again, params_again = make("gymnax:CartPole-v1")
+    assert again is env and params_again is params
+    assert make("gymnax:Acrobot-v1")[0] is not env
+
+
 def test_a_gravity_override_changes_the_trajectory():
     env, params = make("gymnax:CartPole-v1")
     heavier = override(params, ["gravity=12.0"])

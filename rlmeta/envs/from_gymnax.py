@@ -141,8 +141,16 @@ def from_gymnax(name: str) -> tuple[Environment, Any]:
     ``name`` is gymnax's id (``"CartPole-v1"``), with or without the ``"gymnax:"``
     prefix; the returned env's ``name`` has the prefix. Raises ValueError, naming the
     reason, for an unknown name or an env that does not fit (`unsupported_reason`).
+
+    One env object per name (both are immutable), as for our own envs: code that builds
+    and jits per env object (a study's train and test splits) then shares one trace and
+    one compiled program between calls.
     """
-    name = name.removeprefix(PREFIX)
+    return _from_gymnax(name.removeprefix(PREFIX))
+
+
+@functools.lru_cache(maxsize=None)
+def _from_gymnax(name: str) -> tuple[Environment, Any]:
     gx, params = _make(name)
     reason = _misfit(gx, params)
     if reason is not None:
