@@ -4,9 +4,8 @@ In meta play and in the study's evaluation K is passed per run (batched), where 
 `jax.lax.cond` on ``K > 0`` becomes a select that computes the P synthetic steps for
 every run. `rlmeta.compaction.cond` keeps a real branch: a batch whose K are all 0 skips
 the synthetic work. This times one compiled ``jit(vmap(dyna.plan))`` of ``--batch-size``
-paper-budget runs on ``paper-train`` after one phase, with K all 0 (a device shard of meta play whose runs all sit
-at K = 0), K mixed 0/16 and K all 16.
-Compile apart; one warm-up call, then ``--repeats`` timed calls per case in interleaved
+paper-budget runs on ``paper-train`` after one phase, with K all 0 (a device shard of
+meta play whose runs all sit at K = 0), K mixed 0/16 and K all 16. Compile apart; one warm-up call, then ``--repeats`` timed calls per case in interleaved
 rounds, each ended with `block_until_ready`.
 
     python -m benchmarks.plan_skip --env acrobot          # ~3 min
@@ -20,13 +19,10 @@ at K = 0, the decisions this skip saves the planning of (shards: each batch spli
 unbatched, so their K = 0 decisions were skipped before as well.
 
 Run it on two revisions to compare them (the JSON names the commit). Writes
-``benchmarks/results/plan_skip_<env>.json`` (``--quick``: under the temp dir).
+``benchmarks/results/plan_skip_<env>.json`` (``--quick``: `harness.SCRATCH`).
 """
 
 from __future__ import annotations
-
-import tempfile
-from pathlib import Path
 
 from benchmarks import harness
 
@@ -49,13 +45,14 @@ def all_zero_shares(out: str, devices: int) -> dict:
     import os
 
     from experiments import checkpoint
+    from experiments.study import EVAL_CKPT, TRAIN_CKPT
 
     with open(os.path.join(out, "config.json")) as f:
         study = json.load(f)["study"]
     shares = {}
-    for stage, path, batch in (("meta_training", "train", study["meta"]["batch_size"]),
-                               ("meta_evaluation", "evaluate", study["eval_batch_size"])):
-        path = os.path.join(out, path, "checkpoint.msgpack")
+    for stage, path, batch in (("meta_training", TRAIN_CKPT, study["meta"]["batch_size"]),
+                               ("meta_evaluation", EVAL_CKPT, study["eval_batch_size"])):
+        path = os.path.join(out, path)
         if not os.path.exists(path):
             shares[stage] = None
             continue
@@ -98,7 +95,7 @@ def main(argv=None) -> dict:
     if args.quick:
         args.batch_size, args.repeats = 2, 1
         if args.out == harness.RESULTS / "plan_skip.json":
-            args.out = Path(tempfile.gettempdir()) / "rlmeta-bench" / "plan_skip.json"
+            args.out = harness.SCRATCH / "plan_skip.json"
     elif args.out == harness.RESULTS / "plan_skip.json":
         args.out = harness.RESULTS / f"plan_skip_{args.env}.json"
 

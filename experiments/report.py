@@ -148,16 +148,15 @@ PAPER_SCHEDULE = {
     "acrobot": "Fig. 1d: lower values for the most part, ultimately switching to "
                "model-free learning (K = 0)",
 }
-HEURISTIC_SCHEDULES = ("K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC")
 
 
 def schedule(results: dict) -> dict | None:
     """META's K schedule on the evaluation runs, against the heuristic schedules.
 
     Per decision: mean and SD of K over runs and the fraction of runs at K = 0; overall:
-    mean K, the decision where mean K peaks, and each scored heuristic's mean absolute
-    difference from META's mean K per decision (``distance``; ``nearest`` is the
-    smallest). None without META runs.
+    mean K, the decision where mean K peaks, and each other scored approach's (a fixed or
+    scheduled K) mean absolute difference from META's mean K per decision (``distance``;
+    ``nearest`` is the smallest). None without META runs.
     """
     if "META" not in results:
         return None
@@ -165,7 +164,7 @@ def schedule(results: dict) -> dict | None:
     mean = ks.mean(axis=0)
     distance = {a: float(np.abs(mean - np.asarray(results[a]["rollout_lengths"],
                                                   np.float64).mean(axis=0)).mean())
-                for a in HEURISTIC_SCHEDULES if a in results}
+                for a in results if a != "META"}
     return {"mean": mean.tolist(), "sd": ks.std(axis=0).tolist(),
             "at_zero": (ks == 0).mean(axis=0).tolist(), "overall_mean": float(mean.mean()),
             "peak_decision": int(np.argmax(mean)) + 1, "distance": distance,
@@ -363,7 +362,7 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     table = table_markdown(config.env, results, approaches)
     summary = {a: dict(zip(("mean", "se"), mean_se(results[a]["score"]))) for a in approaches}
     stats = analysis(config.env, results, approaches)
-    sched = schedule(results)
+    sched = schedule({a: results[a] for a in approaches})  # in the study's order
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
         "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
         "meta_schedule": sched,

@@ -53,6 +53,14 @@ class CompactionConfig:
         cc.check_probability("compaction.full_width_above", self.full_width_above)
 
 
+def _broadcast_unbatched(axis_size: int, in_batched, tree):
+    """``tree`` with every leaf whose ``in_batched`` flag is False broadcast to the batch
+    (a `custom_vmap` rule's arguments: batched leaves keep their leading batch axis)."""
+    return jax.tree.map(
+        lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
+        in_batched, tree)
+
+
 def while_loop(cond_fun: Callable[[Any], jax.Array], body_fun: Callable[[Any, Any], Any],
                context: Any, init_val: Any, config: CompactionConfig = CompactionConfig()):
     """``while cond_fun(carry): carry = body_fun(context, carry)`` for one lane.
@@ -71,9 +79,7 @@ def while_loop(cond_fun: Callable[[Any], jax.Array], body_fun: Callable[[Any, An
         return loop(context, init_val)
 
     def batched_rule(axis_size: int, in_batched, context, carry):
-        context, carry = jax.tree.map(
-            lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
-            tuple(in_batched), (context, carry))
+        context, carry = _broadcast_unbatched(axis_size, tuple(in_batched), (context, carry))
         lanes = min(config.lanes, axis_size)
         num_slots = -(-axis_size // lanes) * lanes
         vmapped_body = jax.vmap(body_fun)
@@ -148,9 +154,7 @@ def cond(pred: jax.Array, true_fun: Callable[[Any], Any], false_fun: Callable[[A
 
     def batched_rule(axis_size: int, in_batched, pred, operand, true_consts, false_consts):
         pred_batched, operand_batched, true_batched, false_batched = in_batched
-        operand = jax.tree.map(
-            lambda batched, x: x if batched else jnp.broadcast_to(x, (axis_size,) + x.shape),
-            operand_batched, operand)
+        operand = _broadcast_unbatched(axis_size, operand_batched, operand)
         axes = lambda flags: [0 if batched else None for batched in flags]
         true_vmapped = lambda op: jax.vmap(run_true, (0, axes(true_batched)))(op, true_consts)
         false_vmapped = lambda op: jax.vmap(run_false, (0, axes(false_batched)))(
