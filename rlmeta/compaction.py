@@ -14,6 +14,9 @@ instead (stopped lanes masked, as the plain vmap does): wide batched kernels cos
 per lane than narrow ones on large inputs (model training at D = 140k, B = 32: 0.24 vs
 0.35 s per run-epoch on 4 lanes; benchmarks/README.md at commit 9f45cf6).
 
+A batch of at most ``lanes`` lanes always runs whole (one chunk would be the batch),
+which is the plain vmap's loop.
+
 Per lane the result is the plain loop's, up to the rounding of batched kernels, which
 differs with the number of lanes sharing them. Under nested vmaps only the innermost
 uses the rule (the outer one batches the rule's wide-or-chunks `cond` into a select that
@@ -109,6 +112,10 @@ def while_loop(cond_fun: Callable[[Any], jax.Array], body_fun: Callable[[Any, An
 
         def step(carry):
             active = going(carry)
+            if axis_size <= config.lanes:
+                # One chunk would be the whole batch: compacting saves no work (and its
+                # gathers would cost some and double the compiled body).
+                return step_all(carry, active)
             wide = jnp.sum(active) > config.full_width_above * axis_size
             return jax.lax.cond(wide, step_all, step_going, carry, active)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import chex
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -49,6 +50,29 @@ def test_compacted_loop_equals_plain_vmap_and_solo(config):
     for i in (0, 6, 8):  # and lane i equals the loop run alone (no vmap: lax.while_loop)
         alone = jax.jit(_loop(config))(weights[i], starts[i])
         chex.assert_trees_all_equal(jax.tree.map(lambda x: x[i], compact), alone)
+
+
+def _primitives(jaxpr, names=None):
+    """Names of every primitive in ``jaxpr`` and its sub-jaxprs."""
+    names = set() if names is None else names
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            _primitives(sub, names)
+    return names
+
+
+def test_a_batch_no_wider_than_a_chunk_runs_whole():
+    """At most ``lanes`` lanes: one chunk would be the whole batch, so the rule runs the
+    plain vmap's loop (no wide-or-chunks cond, no gathers) and equals it bit for bit."""
+    starts = jnp.array([1, 27, 97], jnp.int32)
+    weights = jnp.array([0.5, 1.0, 2.0])
+    plain = jax.vmap(_loop(CompactionConfig(enabled=False)))
+    small = jax.vmap(_loop(CompactionConfig(lanes=3)))
+    chex.assert_trees_all_equal(jax.jit(plain)(weights, starts), jax.jit(small)(weights, starts))
+    assert "cond" not in _primitives(jax.make_jaxpr(small)(weights, starts).jaxpr)
+    wider = jax.vmap(_loop(CompactionConfig(lanes=2)))  # 3 lanes > 2: compacts
+    assert "cond" in _primitives(jax.make_jaxpr(wider)(weights, starts).jaxpr)
 
 
 def test_unbatched_arguments_are_broadcast():
