@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 from rlmeta import buffer as replay
+from rlmeta.compaction import CompactionConfig
 from rlmeta.dqn import DQNConfig
 from rlmeta.dyna import DynaConfig, make_dyna
 from rlmeta.envs import make
+from rlmeta.model import ModelConfig
 from helpers import tiny_config
 
 
@@ -76,9 +78,11 @@ def test_rollout_k5_matches_stepping_the_model_by_hand(mountaincar):
 @pytest.fixture(scope="module")
 def batched_runs(mountaincar):
     """Four seeds x mixed K in one vmapped, jitted computation (compiled once), under a
-    lowered cap on K (16): the K = 32 run plans with, and records, K = 16."""
+    lowered cap on K (16): the K = 32 run plans with, and records, K = 16. Model training
+    compacts to 2 lanes (4 runs would fit the default 4 lanes whole)."""
     env, params = mountaincar
-    dyna = make_dyna(env, tiny_config(max_rollout_length=16))
+    model = ModelConfig(max_epochs=3, compaction=CompactionConfig(lanes=2))
+    dyna = make_dyna(env, tiny_config(max_rollout_length=16, model=model))
     traces = []
 
     def run(key, k):
