@@ -1,8 +1,9 @@
-"""`python -m experiments.run` (the study CLI): smoke end to end, exact resume after
-SIGKILL, corrupted checkpoints, bad input."""
+"""`python -m experiments.run` (the study CLI): the README's command (acrobot) at the smoke
+preset end to end, exact resume after SIGKILL, corrupted checkpoints, bad input."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -14,28 +15,36 @@ import pytest
 from experiments import checkpoint
 from helpers import REPO, check_outputs, cli
 
+# Two RK4 sub-steps instead of the presets' eight: the study's programs are compiled, not
+# run, for most of these tests, and each sub-step is unrolled into every env step of
+# them. The integrator itself is tested in tests/test_envs.py.
+SUBSTEPS = "num_substeps=2"
+SMOKE = ["--env", "acrobot", "--preset", "smoke", "--no-progress",
+         "--train-env-params", SUBSTEPS, "--test-env-params", SUBSTEPS]
+
 
 @pytest.fixture(scope="session")
-def smoke_mountaincar(run_env, tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("smoke") / "mountaincar")
-    result = cli(["--env", "mountaincar", "--preset", "smoke", "--out", out, "--no-progress"],
-                 run_env, timeout=600)
+def smoke_acrobot(run_env, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("smoke") / "acrobot")
+    result = cli([*SMOKE, "--out", out], run_env, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     return out
 
 
-def test_smoke_mountaincar_end_to_end(smoke_mountaincar):
-    check_outputs(smoke_mountaincar, "mountaincar")
+def test_smoke_acrobot_end_to_end(smoke_acrobot):
+    check_outputs(smoke_acrobot, "acrobot")
+    with open(os.path.join(smoke_acrobot, "config.json")) as f:
+        study = json.load(f)["study"]
+    assert study["train_env_params"] == study["test_env_params"] == [SUBSTEPS]
 
 
-def test_resume_after_sigkill_is_exact(run_env, smoke_mountaincar, tmp_path):
+def test_resume_after_sigkill_is_exact(run_env, smoke_acrobot, tmp_path):
     """Kill the run right after its first checkpoint, resume, compare bit for bit.
 
     The training stage only: its checkpoint, byte for byte the uninterrupted study's,
     is all the evaluation reads of it (the study's other outputs follow from it)."""
     out = str(tmp_path / "killed")
-    args = ["--env", "mountaincar", "--preset", "smoke", "--out", out, "--no-progress",
-            "--stage", "train"]
+    args = [*SMOKE, "--out", out, "--stage", "train"]
     proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=REPO,
                             env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     first = os.path.join(out, "train", "checkpoint.msgpack")
@@ -50,23 +59,22 @@ def test_resume_after_sigkill_is_exact(run_env, smoke_mountaincar, tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "meta-batch 1/" not in resumed.stderr + resumed.stdout  # resumed, not redone
     with open(first, "rb") as a, \
-            open(os.path.join(smoke_mountaincar, "train", "checkpoint.msgpack"), "rb") as b:
+            open(os.path.join(smoke_acrobot, "train", "checkpoint.msgpack"), "rb") as b:
         assert a.read() == b.read()
 
 
-def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_mountaincar, tmp_path):
+def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_acrobot, tmp_path):
     out = str(tmp_path / "corrupt")
     os.makedirs(os.path.join(out, "train"))
     for name in ["config.json", "train/checkpoint.msgpack"]:
-        with open(os.path.join(smoke_mountaincar, name), "rb") as f:
+        with open(os.path.join(smoke_acrobot, name), "rb") as f:
             data = f.read()
         if name.endswith("msgpack"):
             data = data[: len(data) // 2]  # truncated
         with open(os.path.join(out, name), "wb") as f:
             f.write(data)
     before = open(os.path.join(out, "train/checkpoint.msgpack"), "rb").read()
-    result = cli(["--env", "mountaincar", "--preset", "smoke", "--out", out, "--no-progress"],
-                 run_env, timeout=300)
+    result = cli([*SMOKE, "--out", out], run_env, timeout=300)
     assert result.returncode == 3
     assert "truncated or corrupted" in result.stderr
     assert open(os.path.join(out, "train/checkpoint.msgpack"), "rb").read() == before
@@ -114,13 +122,12 @@ def test_bad_input_exit_status_of_the_command(run_env, tmp_path):
     assert not out.exists()
 
 
-def test_different_study_in_out_dir(run_env, smoke_mountaincar):
-    before = open(os.path.join(smoke_mountaincar, "config.json")).read()
-    result = cli(["--env", "mountaincar", "--preset", "smoke", "--seed", "5",
-                  "--out", smoke_mountaincar], run_env, timeout=120)
+def test_different_study_in_out_dir(run_env, smoke_acrobot):
+    before = open(os.path.join(smoke_acrobot, "config.json")).read()
+    result = cli([*SMOKE, "--seed", "5", "--out", smoke_acrobot], run_env, timeout=120)
     assert result.returncode == 2 and "holds a different study" in result.stderr
     assert "\n" not in result.stderr.strip()  # one line
-    assert open(os.path.join(smoke_mountaincar, "config.json")).read() == before
+    assert open(os.path.join(smoke_acrobot, "config.json")).read() == before
 
 
 def test_help_lists_options(run_env):
