@@ -71,15 +71,20 @@ def test_comparison_of_two_studies():
     assert "| K=16 | 3 / 3 | -150.0 ± 0.0 | -150.0 ± 5.8 | +25.0 ± 10.0 | no |" in text
 
 
-def test_results_table_of_two_studies(tmp_path, capsys):
-    """tools.results_table: our row beside the paper's per env, n, budget, commit, date."""
+def test_results_table_groups_studies_by_env(tmp_path, capsys):
+    """tools.results_table: per env our rows (labelled by model options; n, budget,
+    commit, date), then the paper's row once."""
     import json
 
     from tools import results_table
 
     dirs = []
-    for env, steps in (("acrobot", 120_000), ("mountaincar", 150_000)):
-        d = tmp_path / env
+    for name, env, steps, dyna in (
+            ("acrobot", "acrobot", 120_000, {}),
+            ("mountaincar", "mountaincar", 150_000, {}),
+            ("acrobot-projection", "acrobot", 120_000, {"project_observations": True,
+                                                        "model": {"terminal_loss": "bce"}})):
+        d = tmp_path / name
         d.mkdir()
         (d / "results.json").write_text(json.dumps({
             "env": env,
@@ -87,19 +92,24 @@ def test_results_table_of_two_studies(tmp_path, capsys):
             "paper": report.PAPER_TABLE[env],
             "runs": {"K=0": {"score": [0.0] * 100}, "META": {"score": [0.0] * 100}}}))
         (d / "config.json").write_text(json.dumps({
-            "study": {"dyna": {"total_steps": steps}, "meta_episodes": 2000},
+            "study": {"dyna": {"total_steps": steps, **dyna}, "meta_episodes": 2000},
             "git_commit": "8a57725096503457e5fed54096537476e4259d08",
             "created": "2026-12-13T23:11:06Z"}))
         dirs.append(str(d))
     assert results_table.main(dirs) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "| | K=0 | META |"
-    assert lines[2] == ("| Acrobot, ours (n = 100, 120k steps, 2000 meta-episodes; 8a57725, "
-                        "started 2026-12-13) | -150.0 ± 3.3 | -131.0 ± 3.5 |")
-    assert lines[3] == "| Acrobot, paper (n = 100, full protocol) | -151.3 ± 3.4 | -130.7 ± 3.5 |"
-    assert lines[4].startswith("| MountainCar, ours (n = 100, 150k steps")
+    assert lines[2] == ("| Acrobot, ours, model as is (n = 100, 120k steps, 2000 meta-episodes; "
+                        "8a57725, started 2026-12-13) | -150.0 ± 3.3 | -131.0 ± 3.5 |")
+    assert lines[3].startswith("| Acrobot, ours, model with projection (n = 100, 120k steps")
+    assert lines[4] == "| Acrobot, paper (n = 100, full protocol) | -151.3 ± 3.4 | -130.7 ± 3.5 |"
+    assert lines[5].startswith("| MountainCar, ours, model as is (n = 100, 150k steps")
+    assert lines[6].startswith("| MountainCar, paper") and len(lines) == 7
     assert results_table.main([str(tmp_path / "none")]) == 2
     assert "results.json is missing" in capsys.readouterr().err
+    assert results_table.model_label({"known_termination": True, "model": {
+        "terminal_loss": "balanced", "terminal_threshold": "f1"}}) == (
+        "model with known termination + balanced terminal loss + F1 terminal threshold")
 
 
 def test_meta_schedule_against_the_heuristics():

@@ -1,12 +1,14 @@
 """Table 1 of several finished studies, ours beside the paper's, as README-ready markdown.
 
     python -m tools.results_table runs/acrobot-paper runs/mountaincar-paper
+    python -m tools.results_table runs/acrobot-paper runs/acrobot-paper-projection
     python -m tools.results_table docs/results/acrobot-small docs/results/mountaincar-small
 
 Reads each study directory's ``results.json`` (written by the study's report stage) and
-``config.json`` (its recorded options and commit): per env a row of ours (mean ± SE per
-approach; n, real-step budget, meta-episodes, the study's commit and start date) and the
-paper's row, in the order given. Prints to stdout; nothing is recomputed.
+``config.json`` (its recorded options and commit): per env (in the order the directories
+first name it) a row of ours per study, labelled with its model options (mean ± SE per
+approach; n, real-step budget, meta-episodes, the study's commit and start date), then
+the paper's row once. Prints to stdout; nothing is recomputed.
 """
 
 from __future__ import annotations
@@ -31,6 +33,20 @@ def _load(directory: str) -> tuple[dict, dict]:
     return results, record
 
 
+def model_label(dyna: dict) -> str:
+    """The study's model-fidelity options in words (a recorded ``study.dyna`` dict; a
+    study recorded before an option existed ran without it): ``"model as is"`` or e.g.
+    ``"model with projection"``."""
+    model = dyna.get("model", {})
+    options = [name for name, on in (
+        ("projection", dyna.get("project_observations", False)),
+        ("known termination", dyna.get("known_termination", False)),
+        ("balanced terminal loss", model.get("terminal_loss", "bce") != "bce"),
+        ("F1 terminal threshold", model.get("terminal_threshold", "fixed") != "fixed"),
+    ) if on]
+    return "model with " + " + ".join(options) if options else "model as is"
+
+
 def table(directories: list[str]) -> str:
     """The markdown table of the studies in ``directories`` (see the module docstring)."""
     loaded = [_load(d) for d in directories]
@@ -38,21 +54,27 @@ def table(directories: list[str]) -> str:
     for results, _ in loaded:
         approaches += [a for a in results["summary"] if a not in approaches]
     lines = ["| | " + " | ".join(approaches) + " |", "|---|" + "---|" * len(approaches)]
-    for results, record in loaded:
-        study, env = record["study"], ENV_NAMES.get(results["env"], results["env"])
-        runs = {len(v["score"]) for v in results["runs"].values()}
-        commit = (record.get("git_commit") or "unknown")[:7]
-        date = (record.get("created") or "?")[:10]
-        ours = [("{:.1f} ± {:.1f}".format(results["summary"][a]["mean"],
-                                          results["summary"][a]["se"])
-                 if a in results["summary"] else "-") for a in approaches]
-        label = (f"{env}, ours (n = {', '.join(map(str, sorted(runs)))}, "
-                 f"{study['dyna']['total_steps'] // 1000}k steps, "
-                 f"{study['meta_episodes']} meta-episodes; {commit}, started {date})")
-        lines.append(f"| {label} | " + " | ".join(ours) + " |")
-        if not results.get("paper"):  # an env the paper did not study
+    envs = list(dict.fromkeys(results["env"] for results, _ in loaded))
+    for env_id in envs:
+        env = ENV_NAMES.get(env_id, env_id)
+        studies = [(results, record) for results, record in loaded if results["env"] == env_id]
+        for results, record in studies:
+            study = record["study"]
+            runs = {len(v["score"]) for v in results["runs"].values()}
+            commit = (record.get("git_commit") or "unknown")[:7]
+            date = (record.get("created") or "?")[:10]
+            ours = [("{:.1f} ± {:.1f}".format(results["summary"][a]["mean"],
+                                              results["summary"][a]["se"])
+                     if a in results["summary"] else "-") for a in approaches]
+            label = (f"{env}, ours, {model_label(study['dyna'])} "
+                     f"(n = {', '.join(map(str, sorted(runs)))}, "
+                     f"{study['dyna']['total_steps'] // 1000}k steps, "
+                     f"{study['meta_episodes']} meta-episodes; {commit}, started {date})")
+            lines.append(f"| {label} | " + " | ".join(ours) + " |")
+        paper_table = studies[0][0].get("paper")
+        if not paper_table:  # an env the paper did not study
             continue
-        paper = [("{} ± {}".format(*results["paper"][a]) if a in results["paper"] else "-")
+        paper = [("{} ± {}".format(*paper_table[a]) if a in paper_table else "-")
                  for a in approaches]
         lines.append(f"| {env}, paper (n = 100, full protocol) | " + " | ".join(paper) + " |")
     return "\n".join(lines)
