@@ -5,8 +5,9 @@ In meta play and in the study's evaluation K is passed per run (batched), where 
 every run. `rlmeta.compaction.cond` keeps a real branch: a batch whose K are all 0 skips
 the synthetic work. This times one compiled ``jit(vmap(dyna.plan))`` of ``--batch-size``
 paper-budget runs on ``paper-train`` after one phase, with K all 0 (a device shard of
-meta play whose runs all sit at K = 0), K mixed 0/16 and K all 16. Compile apart; one warm-up call, then ``--repeats`` timed calls per case in interleaved
-rounds, each ended with `block_until_ready`.
+meta play whose runs all sit at K = 0), K mixed 0/16 and K all 16. Compile apart; one
+warm-up call, then ``--repeats`` timed calls per case in interleaved rounds, each ended
+with `block_until_ready`.
 
     python -m benchmarks.plan_skip --env acrobot          # ~3 min
     python -m benchmarks.plan_skip --quick                # tiny smoke run (scratch out)

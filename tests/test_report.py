@@ -99,17 +99,20 @@ def test_results_table_groups_studies_by_env(tmp_path, capsys):
     assert results_table.main(dirs) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "| | K=0 | META |"
-    assert lines[2] == ("| Acrobot, ours, model as is (n = 100, 120k steps, 2000 meta-episodes; "
+    assert lines[2] == ("| Acrobot, ours, as-is model (n = 100, 120k steps, 2000 meta-episodes; "
                         "8a57725, started 2026-12-13) | -150.0 ± 3.3 | -131.0 ± 3.5 |")
-    assert lines[3].startswith("| Acrobot, ours, model with projection (n = 100, 120k steps")
+    assert lines[3].startswith("| Acrobot, ours, projection model (n = 100, 120k steps")
     assert lines[4] == "| Acrobot, paper (n = 100, full protocol) | -151.3 ± 3.4 | -130.7 ± 3.5 |"
-    assert lines[5].startswith("| MountainCar, ours, model as is (n = 100, 150k steps")
+    assert lines[5].startswith("| MountainCar, ours, as-is model (n = 100, 150k steps")
     assert lines[6].startswith("| MountainCar, paper") and len(lines) == 7
     assert results_table.main([str(tmp_path / "none")]) == 2
     assert "results.json is missing" in capsys.readouterr().err
-    assert results_table.model_label({"known_termination": True, "model": {
+    assert results_table.model_label({"project_observations": True, "model": {
         "terminal_loss": "balanced", "terminal_threshold": "f1"}}) == (
-        "model with known termination + balanced terminal loss + F1 terminal threshold")
+        "projection+balanced+threshold model")
+    assert results_table.model_label({"known_termination": True, "model": {
+        "terminal_loss": "balanced"}}) == (
+        "model with known_termination = True, model.terminal_loss = balanced")
 
 
 def test_meta_schedule_against_the_heuristics():

@@ -33,18 +33,35 @@ def _load(directory: str) -> tuple[dict, dict]:
     return results, record
 
 
+def _recorded(dyna: dict, dotted: str, default):
+    """The recorded value of a dotted `DynaConfig` field (``default`` where the study
+    predates the field)."""
+    value = dyna
+    for part in dotted.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return default
+        value = value[part]
+    return value
+
+
 def model_label(dyna: dict) -> str:
-    """The study's model-fidelity options in words (a recorded ``study.dyna`` dict; a
-    study recorded before an option existed ran without it): ``"model as is"`` or e.g.
-    ``"model with projection"``."""
-    model = dyna.get("model", {})
-    options = [name for name, on in (
-        ("projection", dyna.get("project_observations", False)),
-        ("known termination", dyna.get("known_termination", False)),
-        ("balanced terminal loss", model.get("terminal_loss", "bce") != "bce"),
-        ("F1 terminal threshold", model.get("terminal_threshold", "fixed") != "fixed"),
-    ) if on]
-    return "model with " + " + ".join(options) if options else "model as is"
+    """The study's model in words, from a recorded ``study.dyna`` dict: the
+    `rlmeta.dyna.MODEL_VARIANTS` variant it ran (``"as-is model"``, ``"projection
+    model"``, ...), or the fields set otherwise."""
+    from rlmeta.dyna import MODEL_VARIANTS, DynaConfig
+
+    defaults = {}
+    for dotted in {f for fields in MODEL_VARIANTS.values() for f in fields}:
+        value = DynaConfig()
+        for part in dotted.split("."):
+            value = getattr(value, part)
+        defaults[dotted] = value
+    got = {f: _recorded(dyna, f, default) for f, default in defaults.items()}
+    for variant, fields in MODEL_VARIANTS.items():
+        if got == {**defaults, **fields}:
+            return f"{variant} model"
+    return "model with " + ", ".join(f"{f} = {v}" for f, v in sorted(got.items())
+                                     if v != defaults[f])
 
 
 def table(directories: list[str]) -> str:
