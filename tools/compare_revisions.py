@@ -79,6 +79,8 @@ with open(out + ".json", "w") as f:
 
 
 def child(tree: Path, args, out: str) -> dict:
+    """Time the phase on the revision checked out at ``tree``, in a fresh process;
+    its timings (``out``.json; the outputs go to ``out``.npz)."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     # One XLA device: the phase runs as the single-device program on both revisions.
     env.pop("XLA_FLAGS", None)
@@ -92,6 +94,8 @@ def child(tree: Path, args, out: str) -> dict:
 
 
 def compare_outputs(before: str, after: str) -> dict:
+    """Whether two revisions' saved outputs are bit-identical, with the largest
+    absolute difference of each leaf that is not."""
     import numpy as np
 
     a, b = np.load(before + ".npz"), np.load(after + ".npz")
@@ -108,6 +112,7 @@ def compare_outputs(before: str, after: str) -> dict:
 
 
 def main(argv=None) -> dict:
+    """The command line: time both revisions, alternating, and write the JSON report."""
     ap = harness.parser(__doc__, "compare_revisions", prog="python -m tools.compare_revisions")
     ap.set_defaults(out=harness.SCRATCH / "compare_revisions.json")
     ap.add_argument("--before", default="HEAD", help="git revision of the 'before'")

@@ -116,6 +116,7 @@ def markdown(directories) -> str:
 
 
 def main(argv=None) -> int:
+    """The command line: print the table; exit status 2 on unreadable input."""
     ap = argparse.ArgumentParser(prog="python -m tools.goal_reaching",
                                  description=__doc__.strip().split("\n\n")[0])
     ap.add_argument("directories", nargs="+", help="finished MountainCar studies or ablations")

@@ -98,6 +98,7 @@ def table(directories: list[str]) -> str:
 
 
 def main(argv=None) -> int:
+    """The command line: print the table; exit status 2 on unreadable input."""
     ap = argparse.ArgumentParser(prog="python -m tools.results_table",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("directories", nargs="+", help="reported study directories")
