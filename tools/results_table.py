@@ -14,6 +14,7 @@ the paper's row once. Prints to stdout; nothing is recomputed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -50,12 +51,9 @@ def model_label(dyna: dict) -> str:
     model"``, ...), or the fields set otherwise."""
     from rlmeta.dyna import MODEL_VARIANTS, DynaConfig
 
-    defaults = {}
-    for dotted in {f for fields in MODEL_VARIANTS.values() for f in fields}:
-        value = DynaConfig()
-        for part in dotted.split("."):
-            value = getattr(value, part)
-        defaults[dotted] = value
+    default_dyna = dataclasses.asdict(DynaConfig())
+    defaults = {f: _recorded(default_dyna, f, None)
+                for f in {f for fields in MODEL_VARIANTS.values() for f in fields}}
     got = {f: _recorded(dyna, f, default) for f, default in defaults.items()}
     for variant, fields in MODEL_VARIANTS.items():
         if got == {**defaults, **fields}:
