@@ -5,12 +5,17 @@
 of the checkpoints, so it may be re-run under newer code), plus the jax and jaxlib
 versions. ``experiments.run`` records it in ``config.json`` and compares it on resume
 (docs/studies.md).
+
+`machine` describes the CPU that computes: XLA:CPU compiles for the host's instruction
+set (vector width, fused multiply-add), so the same program and seed give the same bits
+only on the same kind of CPU. ``config.json`` lists the machines a study's batches ran on.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import platform
 from importlib import metadata
 
 SOURCE_DIRS = ("rlmeta", "experiments")
@@ -75,3 +80,44 @@ def changes(old: dict, new: dict) -> list[str]:
     if not out and old.get("sha256") != new.get("sha256"):
         out.append("the fingerprint (same files and versions, other hash scheme)")
     return out
+
+
+# The host features that change XLA:CPU's float rounding (x86: vector width, FMA; Arm:
+# NEON/SVE). Recorded, not the whole flag list, so that two hosts compare equal exactly
+# when these do.
+ROUNDING_FEATURES = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_bf16",
+                     "amx_tile", "asimd", "sve", "sve2")
+
+
+def _cpuinfo(text: str) -> tuple[str | None, set[str]]:
+    """(CPU model name, feature flags) from ``/proc/cpuinfo`` text (x86 or Arm Linux)."""
+    model, flags = None, set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip().lower()
+        if key in ("model name", "cpu model") and model is None:
+            model = value.strip()
+        elif key in ("flags", "features") and not flags:
+            flags = set(value.split())
+    return model, flags
+
+
+def machine(cpuinfo: str | None = None) -> dict:
+    """``{"cpu", "arch", "features", "backend"}``: the CPU model name, its architecture,
+    which of `ROUNDING_FEATURES` it has, and JAX's default backend (``"cpu"``, ``"gpu"``).
+
+    ``cpuinfo``: ``/proc/cpuinfo``'s text (read when None; elsewhere than Linux the model
+    falls back to `platform.processor` and the features are unknown, an empty list).
+    """
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            cpuinfo = ""
+    model, flags = _cpuinfo(cpuinfo)
+    import jax
+
+    return {"cpu": model or platform.processor() or "unknown", "arch": platform.machine(),
+            "features": [f for f in ROUNDING_FEATURES if f in flags],
+            "backend": jax.default_backend()}

@@ -540,11 +540,35 @@ def check_code(config: StudyConfig, out: str, record: dict) -> bool:
     return True
 
 
+def note_machine(record: dict, pending: str | None) -> bool:
+    """Append this machine to ``record["machines"]`` (config.json) if it differs from the
+    last one listed; returns whether it did.
+
+    Each entry is `experiments.fingerprint.machine` plus ``"from"`` (the first batch it
+    computed, e.g. ``"train batch 120/200"``) and ``"time"``. The same code and seed give
+    the same bits only on the same kind of CPU (docs/studies.md), so this list says which
+    batches an exact rerun needs which machine for. ``pending`` None (nothing to compute:
+    a report) records nothing.
+    """
+    from experiments import fingerprint
+
+    if pending is None:
+        return False
+    now = fingerprint.machine()
+    machines = record.setdefault("machines", [])
+    last = machines[-1] if machines else None
+    if last is not None and all(last.get(k) == v for k, v in now.items()):
+        return False
+    machines.append({"from": pending, **now,
+                     "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    return True
+
+
 def prepare_output(config: StudyConfig) -> str:
     """Check ``out`` holds this study (or nothing), then record the study there.
 
-    A new study's ``config.json`` gets its identity, package versions, git commit and
-    code fingerprint. An existing one must have the same identity (`identity_differences`)
+    A new study's ``config.json`` gets its identity, package versions, git commit, code
+    fingerprint and machine (`note_machine`, also on every resume). An existing one must have the same identity (`identity_differences`)
     and pass `check_code`. ValueError (one line) if not; OSError if it cannot be written.
     The caller holds the directory's lock (`experiments.lock`).
     """
@@ -566,7 +590,8 @@ def prepare_output(config: StudyConfig) -> str:
         if diff:
             raise ValueError(f"{out} holds a different study (differs in: {_short(diff)}); "
                              "use another --out or the same options")
-        if check_code(config, out, record):
+        changed = check_code(config, out, record)
+        if note_machine(record, pending_work(config, out)) or changed:
             checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
         return out
     import flax
@@ -582,6 +607,7 @@ def prepare_output(config: StudyConfig) -> str:
         "env_declares": env_declares(study_env(config, "train")[0]),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+    note_machine(record, pending_work(config, out))
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
     return out
 

@@ -5,7 +5,12 @@ over several devices gives the same runs).
 Guards optimisations (issue 5): a change to the inner loop that is meant to be a pure
 speed-up must leave these results unchanged. Tolerance: integer statistics exactly,
 floats to a relative 1e-5 (documented in docs/protocol.md), since a re-ordered float
-reduction in a changed kernel may move the last bits without changing the algorithm.
+reduction in a changed kernel may move the last bits without changing the algorithm, and
+so may another kind of CPU: XLA:CPU compiles for the host's instruction set (vector
+width, FMA), so the file's bits are its recording machine's (``_machine``; absent in a
+file recorded before machines were) and other CPUs match them to that tolerance only.
+The signed errors (model minus real return or length) are differences of two sums and
+are compared at their operands' scale (`DIFFERENCE_OPERANDS`), not their own.
 A change that alters results on purpose regenerates the file, and says so in its commit:
 
     PYTHONPATH=. python tests/test_golden.py      # rewrites tests/data/golden_run.json
@@ -26,6 +31,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 from helpers import FULL_OPTIMIZATION, tiny_config  # noqa: E402
 
+from experiments import fingerprint  # noqa: E402
 from rlmeta.dyna import make_dyna  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
 from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
@@ -35,6 +41,13 @@ GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden_run.json")
 # plannings after phases 1, 2 and 3; the last one precedes the final evaluation).
 SEEDS = (0, 1, 2)
 ROLLOUT_LENGTHS = (0, 4, 16)
+RTOL, ATOL = 1e-5, 1e-6
+# Signed difference field -> the field on the scale of its operands. E.g. return_error
+# 1.14 = predicted -197.86 minus real -199.0: cancellation leaves one float32 ulp of the
+# operands (1.5e-5 at 199) as a relative 1.3e-5 of the result, as an AVX2 machine gave
+# against the file's recording machine. So they are compared to RTOL of
+# |real| + |error| (a bound on the operands' magnitude), not of the error itself.
+DIFFERENCE_OPERANDS = {"return_error": "mean_return", "length_error": "mean_length"}
 
 
 def _checksums(tree) -> list[float]:
@@ -59,7 +72,8 @@ def golden_batch(mesh=None):
 
 
 def golden_record(state, stats, plans, score) -> dict:
-    """Every recorded number of a golden batch (JSON-ready)."""
+    """Every recorded number of a golden batch (JSON-ready); ``_machine`` (not compared)
+    is `experiments.fingerprint.machine`, the CPU that computed them."""
     record = {f: np.asarray(getattr(stats, f)).tolist() for f in stats.__dataclass_fields__}
     record.update({"plan." + f: np.asarray(getattr(plans, f)).tolist()
                    for f in plans.__dataclass_fields__})
@@ -67,7 +81,16 @@ def golden_record(state, stats, plans, score) -> dict:
     record["q_params"] = _checksums(state.agent.params)
     record["model_params"] = _checksums(state.model)
     record["real_buffer"] = _checksums(state.real)
+    record["_machine"] = fingerprint.machine()
     return record
+
+
+def tolerance(name: str, record: dict) -> np.ndarray | float:
+    """The absolute tolerance for float field ``name`` of the expected ``record``."""
+    if name in DIFFERENCE_OPERANDS:
+        operand = np.nan_to_num(np.asarray(record[DIFFERENCE_OPERANDS[name]], np.float64))
+        return ATOL + RTOL * (np.abs(operand) + np.abs(np.asarray(record[name])))
+    return ATOL + RTOL * np.abs(np.asarray(record[name], np.float64))
 
 
 @pytest.fixture(scope="module")
@@ -79,13 +102,40 @@ def test_golden_run_unchanged(batch):
     with open(GOLDEN) as f:
         expected = json.load(f)
     got = golden_record(*batch)
+    recorded_on = expected.pop("_machine", "a machine not recorded")
+    machines = f"recorded on {recorded_on}, computed on {got.pop('_machine')}"
     assert set(got) == set(expected)
     for name, want in expected.items():
         want, have = np.asarray(want), np.asarray(got[name])
         if want.dtype.kind in "iub":
-            np.testing.assert_array_equal(have, want, err_msg=name)
+            np.testing.assert_array_equal(have, want, err_msg=f"{name} ({machines})")
         else:
-            np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-6, err_msg=name)
+            assert_close(have, want, tolerance(name, expected), f"{name} ({machines})")
+
+
+def assert_close(have, want, atol, err_msg: str) -> None:
+    """``|have - want| <= atol`` elementwise (``atol`` an array or scalar); NaN where
+    ``want`` is NaN, nowhere else."""
+    assert have.shape == want.shape, f"{err_msg}: shape {have.shape} != {want.shape}"
+    np.testing.assert_array_equal(np.isnan(have), np.isnan(want), err_msg=err_msg)
+    atol = np.broadcast_to(atol, want.shape)
+    ok = np.isnan(want) | (np.abs(have - want) <= atol)
+    assert ok.all(), (f"{err_msg}: at {np.argwhere(~ok).tolist()} got {have[~ok]}, "
+                      f"expected {want[~ok]} within {atol[~ok]}")
+
+
+def test_difference_fields_compared_at_operand_scale():
+    """The signed errors get the tolerance of their operands' magnitude, the rest their
+    own: a shift of one float32 ulp of 199 passes on return_error 1.14, not on a loss."""
+    record = {"mean_return": [[-199.0]], "return_error": [[1.14]], "loss": [[1.14]]}
+    ulp = float(np.spacing(np.float32(199.0)))
+    want = np.asarray(record["return_error"])
+    assert_close(want + ulp, want, tolerance("return_error", record), "return_error")
+    with pytest.raises(AssertionError, match="loss"):
+        assert_close(want + ulp, want, tolerance("loss", record), "loss")
+    with pytest.raises(AssertionError, match="return_error"):  # a real change still fails
+        assert_close(want + 0.01, want, tolerance("return_error", record), "return_error")
+    assert tolerance("return_error", record)[0, 0] < 1e-5 * 201  # still 1e-5 relative
 
 
 def test_different_seeds_are_different_runs(batch):

@@ -549,6 +549,42 @@ def test_resume_under_changed_code_refused_then_allowed(tmp_path, capsys, monkey
     assert len(_record(out)["code_changes"]) == 1
 
 
+def test_machine_parses_cpuinfo():
+    x86 = ("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC\n"
+           "flags\t\t: fpu sse4_2 avx avx2 fma sha_ni\n\nprocessor\t: 1\n"
+           "model name\t: AMD EPYC\nflags\t\t: fpu\n")
+    got = fingerprint.machine(x86)
+    assert got["cpu"] == "AMD EPYC" and got["features"] == ["sse4_2", "avx", "avx2", "fma"]
+    assert got["backend"] == "cpu"
+    arm = "processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd sve crc32\n"
+    assert fingerprint.machine(arm)["features"] == ["asimd", "sve"]
+    assert fingerprint.machine("")["features"] == []
+
+
+def test_machines_recorded_per_batch_range(tmp_path, monkeypatch, stages):
+    """config.json lists each machine kind with the first batch it computed: the same
+    code and seed give the same bits only on the same kind of CPU (docs/studies.md)."""
+    out = str(tmp_path / "out")
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
+    assert "machines" not in _record(out)  # nothing computed: no machine
+    assert run.main([*SMOKE, "--out", out, "--stage", "train"]) == 0
+    [first] = _record(out)["machines"]
+    assert first["from"] == "train batch 0/2" and first["time"]
+    assert {k: first[k] for k in ("cpu", "arch", "features", "backend")} == fingerprint.machine()
+    assert run.main([*SMOKE, "--out", out]) == 0  # same machine: not listed again
+    assert _record(out)["machines"] == [first]
+    checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {"next_batch": 1})
+    other = {**fingerprint.machine(), "cpu": "Other CPU", "features": ["avx", "avx512f"]}
+    monkeypatch.setattr(fingerprint, "machine", lambda cpuinfo=None: other)
+    assert run.main([*SMOKE, "--out", out]) == 0
+    [_, second] = _record(out)["machines"]
+    assert second["from"] == "train batch 1/2" and second["cpu"] == "Other CPU"
+    _finish(out, run.parse(SMOKE))
+    monkeypatch.setattr(fingerprint, "machine", lambda cpuinfo=None: {**other, "cpu": "Third"})
+    assert run.main([*SMOKE, "--out", out]) == 0  # finished: nothing computed, not listed
+    assert len(_record(out)["machines"]) == 2
+
+
 def test_finished_study_reported_under_any_code(tmp_path, capsys, monkeypatch, stages):
     out = str(tmp_path / "out")
     assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
