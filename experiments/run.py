@@ -500,12 +500,13 @@ def _short(items, limit=6) -> str:
                                         if len(items) > limit else "")
 
 
-def check_code(config: StudyConfig, out: str, record: dict) -> bool:
+def check_code(config: StudyConfig, out: str, record: dict, pending: str | None) -> bool:
     """Compare the study's recorded code fingerprint with this code's (see docs/studies.md).
 
-    Updates ``record`` (the loaded config.json) in place and returns whether it changed
-    (then the caller writes it). ValueError if this command would compute a batch under
-    code other than the study's and ``--allow-code-change`` is not given.
+    ``pending``: `pending_work` of this command. Updates ``record`` (the loaded
+    config.json) in place and returns whether it changed (then the caller writes it).
+    ValueError if this command would compute a batch under code other than the study's and
+    ``--allow-code-change`` is not given.
     """
     from experiments import fingerprint
 
@@ -513,7 +514,6 @@ def check_code(config: StudyConfig, out: str, record: dict) -> bool:
     old = record.get("code_fingerprint")
     if old is not None and old.get("sha256") == now["sha256"]:
         return False
-    pending = pending_work(config, out)
     if pending is None:
         return False  # nothing computed by this command: reporting is code-independent
     if old is None:
@@ -533,11 +533,16 @@ def check_code(config: StudyConfig, out: str, record: dict) -> bool:
             "pass --allow-code-change (recorded in its config.json)")
     record.setdefault("code_changes", []).append({
         "batch": pending, "fingerprint": now["sha256"], "changed": changed,
-        "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+        "time": _utc_now()})
     record["code_fingerprint"] = now
     print(f"note: --allow-code-change: continuing {out} at {pending} under changed code "
           f"({_short(changed)}); recorded in its config.json", file=sys.stderr)
     return True
+
+
+def _utc_now() -> str:
+    """The time now, as config.json records it (``"2026-12-14T08:00:00Z"``)."""
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
 def note_machine(record: dict, pending: str | None) -> bool:
@@ -559,8 +564,7 @@ def note_machine(record: dict, pending: str | None) -> bool:
     last = machines[-1] if machines else None
     if last is not None and all(last.get(k) == v for k, v in now.items()):
         return False
-    machines.append({"from": pending, **now,
-                     "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    machines.append({"from": pending, **now, "time": _utc_now()})
     return True
 
 
@@ -568,8 +572,9 @@ def prepare_output(config: StudyConfig) -> str:
     """Check ``out`` holds this study (or nothing), then record the study there.
 
     A new study's ``config.json`` gets its identity, package versions, git commit, code
-    fingerprint and machine (`note_machine`, also on every resume). An existing one must have the same identity (`identity_differences`)
-    and pass `check_code`. ValueError (one line) if not; OSError if it cannot be written.
+    fingerprint and machine (`note_machine`, also on every resume). An existing one must
+    have the same identity (`identity_differences`) and pass `check_code`. ValueError (one
+    line) if not; OSError if it cannot be written.
     The caller holds the directory's lock (`experiments.lock`).
     """
     from experiments import checkpoint, fingerprint
@@ -590,8 +595,9 @@ def prepare_output(config: StudyConfig) -> str:
         if diff:
             raise ValueError(f"{out} holds a different study (differs in: {_short(diff)}); "
                              "use another --out or the same options")
-        changed = check_code(config, out, record)
-        if note_machine(record, pending_work(config, out)) or changed:
+        pending = pending_work(config, out)
+        changed = check_code(config, out, record, pending)
+        if note_machine(record, pending) or changed:
             checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
         return out
     import flax
@@ -605,7 +611,7 @@ def prepare_output(config: StudyConfig) -> str:
         "git_commit": _git_commit(),
         "code_fingerprint": fingerprint.code_fingerprint(),
         "env_declares": env_declares(study_env(config, "train")[0]),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "created": _utc_now(),
     }
     note_machine(record, pending_work(config, out))
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))

@@ -85,12 +85,13 @@ def golden_record(state, stats, plans, score) -> dict:
     return record
 
 
-def tolerance(name: str, record: dict) -> np.ndarray | float:
-    """The absolute tolerance for float field ``name`` of the expected ``record``."""
+def tolerance(name: str, record: dict) -> np.ndarray:
+    """The absolute tolerance for float field ``name`` of the expected ``record``: RTOL of
+    its magnitude, plus its operand's for a signed difference (`DIFFERENCE_OPERANDS`)."""
+    scale = np.abs(np.asarray(record[name], np.float64))
     if name in DIFFERENCE_OPERANDS:
-        operand = np.nan_to_num(np.asarray(record[DIFFERENCE_OPERANDS[name]], np.float64))
-        return ATOL + RTOL * (np.abs(operand) + np.abs(np.asarray(record[name])))
-    return ATOL + RTOL * np.abs(np.asarray(record[name], np.float64))
+        scale += np.abs(np.nan_to_num(np.asarray(record[DIFFERENCE_OPERANDS[name]], np.float64)))
+    return ATOL + RTOL * scale
 
 
 @pytest.fixture(scope="module")
