@@ -96,14 +96,21 @@ def analysis(env: str, results: dict, approaches) -> dict:
         for a in approaches:
             if a == "META":
                 continue
-            other = np.asarray(results[a]["score"], np.float64)
-            n = min(len(meta), len(other))
-            diff = meta[:n] - other[:n]
-            m, se = mean_se(diff)
-            low, high = bootstrap_ci(diff, lambda x, axis=-1: np.mean(x, axis=axis))
-            out["paired_vs_meta"][a] = {"n": int(n), "mean": m, "se": se, "ci95": [low, high],
-                                        "exceeds_2se": bool(abs(m) > 2 * se)}
+            out["paired_vs_meta"][a] = paired_difference(meta, results[a]["score"])
     return out
+
+
+def paired_difference(x, y) -> dict:
+    """``x - y`` paired run by run over their common first n runs (run i of each shares
+    its evaluation seed): n, mean difference, its SE, its 95% bootstrap CI and whether it
+    exceeds two SEs."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    n = min(len(x), len(y))
+    diff = x[:n] - y[:n]
+    m, se = mean_se(diff)
+    low, high = bootstrap_ci(diff, lambda v, axis=-1: np.mean(v, axis=axis))
+    return {"n": int(n), "mean": m, "se": se, "ci95": [low, high],
+            "exceeds_2se": bool(abs(m) > 2 * se)}
 
 
 def _percent(fraction) -> str:
@@ -191,11 +198,15 @@ def schedule_markdown(env: str, sched: dict) -> str:
     return text
 
 
-def comparison(before: dict, after: dict, approaches) -> dict:
+def comparison(before: dict, after: dict, approaches, paired: bool = False) -> dict:
     """Per approach scored in both studies' evaluations (``{approach: {"score": [...]}}``):
-    n, mean and SE of each, the difference after - before, its SE and whether it is
-    within two SEs. The SEs are those of independent samples: two revisions of the code
-    share evaluation seeds, but a changed key order gives the runs other random streams."""
+    n, mean and SE of each, the difference after - before, its SE as of independent
+    samples and whether it is within two SEs. With ``paired`` (the two evaluations used
+    the same seeds, `evaluation_seeds_match`) also ``paired``: after - before run by run
+    (`paired_difference`). Pairing by seed is valid whatever either code did with its
+    seeds; it narrows the SE as far as the paired runs share their random streams (at one
+    commit a heuristic's runs are the same runs; a revision that changed the key order
+    leaves them unrelated, and the paired SE then about equals the independent one)."""
     rows = {}
     for a in approaches:
         if a not in before or a not in after:
@@ -205,20 +216,43 @@ def comparison(before: dict, after: dict, approaches) -> dict:
         rows[a] = {"n": [len(np.asarray(before[a]["score"])), len(np.asarray(after[a]["score"]))],
                    "before": [m0, se0], "after": [m1, se1], "difference": [diff, diff_se],
                    "within_2se": bool(abs(diff) <= 2 * diff_se)}
+        if paired:
+            rows[a]["paired"] = paired_difference(after[a]["score"], before[a]["score"])
     return rows
 
 
+def evaluation_seeds_match(before: dict, after: dict) -> bool:
+    """Whether two studies' ``config.json["study"]`` records scored run i of every
+    approach on the same env with the same seed: the same env, test env params, master
+    seed and evaluation batch size (the evaluation keys are
+    ``split(fold_in(PRNGKey(seed + offset), j), eval_batch_size)``, experiments.study).
+    A record without test env params predates the option: it had none."""
+    before, after = ({"test_env_params": [], **r} for r in (before, after))
+    fields = ("env", "test_env_params", "seed", "eval_batch_size")
+    return all(k in before and k in after and before[k] == after[k] for k in fields)
+
+
 def comparison_markdown(rows: dict, before_name: str, after_name: str) -> str:
-    """`comparison` as a markdown table (before = ``before_name``, after = ``after_name``)."""
+    """`comparison` as a markdown table (before = ``before_name``, after = ``after_name``),
+    with the paired difference's column where `comparison` paired the runs."""
+    paired = any("paired" in r for r in rows.values())
     text = (f"Final scores of `{after_name}` (after) against `{before_name}` (before), mean "
-            "± SE; the difference's SE treats the two as independent samples.\n\n"
-            "| approach | n | before | after | after - before | within 2 SE |\n"
-            "|---|---|---|---|---|---|\n")
+            "± SE; the difference's SE treats the two as independent samples"
+            + ("; the paired one pairs run i of each (the same evaluation seeds), "
+               "with its 95% bootstrap CI" if paired else "") + ".\n\n"
+            "| approach | n | before | after | after - before | within 2 SE |"
+            + (" paired, after - before [95% CI] |" if paired else "") + "\n"
+            "|---|---|---|---|---|---|" + ("---|" if paired else "") + "\n")
     for a, r in rows.items():
         text += (f"| {a} | {r['n'][0]} / {r['n'][1]} | {r['before'][0]:.1f} ± "
                  f"{r['before'][1]:.1f} | {r['after'][0]:.1f} ± {r['after'][1]:.1f} | "
                  f"{r['difference'][0]:+.1f} ± {r['difference'][1]:.1f} | "
-                 f"{'yes' if r['within_2se'] else 'no'} |\n")
+                 f"{'yes' if r['within_2se'] else 'no'} |")
+        if paired:
+            p = r["paired"]
+            text += (f" {p['mean']:+.1f} ± {p['se']:.1f} [{p['ci95'][0]:+.1f}, "
+                     f"{p['ci95'][1]:+.1f}] (n = {p['n']}) |")
+        text += "\n"
     return text
 
 

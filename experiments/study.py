@@ -213,12 +213,23 @@ def report(config, out):
     if config.compare_to:
         other_path = os.path.join(config.compare_to, EVAL_CKPT)
         other = dict(checkpoint.load(other_path)["results"])
-        rows = reporting.comparison(other, results, config.approaches)
+        paired = reporting.evaluation_seeds_match(_study_record(config.compare_to),
+                                                  _study_record(out))
+        rows = reporting.comparison(other, results, config.approaches, paired)
         text = reporting.comparison_markdown(rows, config.compare_to, out)
         checkpoint.atomic_write_text(os.path.join(out, "comparison.md"), text)
         checkpoint.atomic_write_text(os.path.join(out, "comparison.json"), json.dumps(
             {"before": config.compare_to, "after": out, "approaches": rows}, indent=2))
         print(text, end="")
+
+
+def _study_record(out: str) -> dict:
+    """``config.json["study"]`` of the study in ``out`` ({} without one)."""
+    path = os.path.join(out, "config.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f).get("study", {})
 
 
 def status(out: str, per: int = 100) -> str:

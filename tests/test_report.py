@@ -69,6 +69,37 @@ def test_comparison_of_two_studies():
     text = report.comparison_markdown(rows, "runs/a", "runs/b")
     assert "| K=0 | 2 / 2 | -150.0 ± 50.0 | -100.0 ± 0.0 | +50.0 ± 50.0 | yes |" in text
     assert "| K=16 | 3 / 3 | -150.0 ± 0.0 | -150.0 ± 5.8 | +25.0 ± 10.0 | no |" in text
+    assert "paired" not in text
+
+
+def test_paired_comparison_of_two_studies():
+    """With the same evaluation seeds the comparison also pairs run i of each: a shift
+    common to every run has paired SE 0 where the independent SE is not 0."""
+    before = {"K=0": {"score": np.array([-200.0, -100.0, -150.0])}}
+    after = {"K=0": {"score": np.array([-190.0, -90.0, -140.0])}}
+    row = report.comparison(before, after, ["K=0"], paired=True)["K=0"]
+    np.testing.assert_allclose(row["difference"], [10.0, np.sqrt(2) * 50 / np.sqrt(3)])
+    assert row["paired"]["n"] == 3 and row["paired"]["se"] == 0.0
+    np.testing.assert_allclose([row["paired"]["mean"], *row["paired"]["ci95"]], 10.0)
+    assert row["paired"]["exceeds_2se"] and row["within_2se"]
+    text = report.comparison_markdown({"K=0": row}, "runs/a", "runs/b")
+    assert "| K=0 | 3 / 3 | -150.0 ± 28.9 | -140.0 ± 28.9 | +10.0 ± 40.8 | yes | " \
+           "+10.0 ± 0.0 [+10.0, +10.0] (n = 3) |" in text
+
+
+def test_evaluation_seeds_match():
+    """Env, test env params, master seed and evaluation batch size decide run i's seed;
+    the meta-training options, the approaches and the model do not."""
+    base = {"env": "acrobot", "test_env_params": [], "seed": 0, "eval_batch_size": 50,
+            "meta": {"batch_size": 10}, "approaches": ["META"]}
+    assert report.evaluation_seeds_match(base, {**base, "meta": {"batch_size": 50},
+                                                "approaches": ["K=0", "META"]})
+    for change in ({"seed": 1}, {"eval_batch_size": 25}, {"env": "mountaincar"},
+                   {"test_env_params": ["link_mass_1=0.9"]}):
+        assert not report.evaluation_seeds_match(base, {**base, **change}), change
+    assert not report.evaluation_seeds_match(base, {})  # no config.json there
+    older = {k: v for k, v in base.items() if k != "test_env_params"}  # predates the option
+    assert report.evaluation_seeds_match(older, base)
 
 
 def test_results_table_groups_studies_by_env(tmp_path, capsys):

@@ -12,6 +12,7 @@ import errno
 import json
 import math
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -303,6 +304,12 @@ def test_compare_to_writes_the_comparison(tmp_path, capsys, monkeypatch):
     recorded = json.load(open(os.path.join(after, "comparison.json")))
     assert recorded["before"] == before and set(recorded["approaches"]) == set(config.approaches)
     assert "after - before" in open(os.path.join(after, "comparison.md")).read()
+    assert "paired" not in recorded["approaches"]["K=0"]  # no config.json in `before`
+    # The same evaluation seeds recorded in both: the runs are paired too.
+    shutil.copy(os.path.join(after, "config.json"), os.path.join(before, "config.json"))
+    assert run.main([*SMOKE, "--out", after, "--stage", "report", "--compare-to", before]) == 0
+    recorded = json.load(open(os.path.join(after, "comparison.json")))
+    assert recorded["approaches"]["K=0"]["paired"]["n"] == config.eval_runs
 
 
 def test_status_reads_progress_without_the_lock(tmp_path, capsys, stages, live_pid):
