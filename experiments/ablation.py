@@ -145,7 +145,7 @@ def prepare(config: AblationConfig, out: str) -> None:
     check that the one there is this one and that its code is this code while cells are
     left (ValueError, one line)."""
     from experiments import checkpoint, fingerprint
-    from experiments.run import _git_commit, check_output_path, identity_differences
+    from experiments.run import _git_commit, _utc_now, check_output_path, identity_differences
 
     check_output_path(out)
     path = os.path.join(out, "config.json")
@@ -171,7 +171,7 @@ def prepare(config: AblationConfig, out: str) -> None:
               "variants": {v: MODEL_VARIANTS[v] for v in config.variants},
               "env_preset": "paper-train", "versions": {"jax": jax.__version__},
               "git_commit": _git_commit(), "code_fingerprint": now,
-              "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+              "created": _utc_now()}
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
 
 

@@ -202,8 +202,8 @@ def comparison(before: dict, after: dict, approaches, paired: bool = False) -> d
     """Per approach scored in both studies' evaluations (``{approach: {"score": [...]}}``):
     n, mean and SE of each, the difference after - before, its SE as of independent
     samples and whether it is within two SEs. With ``paired`` (the two evaluations used
-    the same seeds, `evaluation_seeds_match`) also ``paired``: after - before run by run
-    (`paired_difference`). Pairing by seed is valid whatever either code did with its
+    the same seeds, `experiments.study.evaluation_seeds_match`) also ``paired``: after -
+    before run by run (`paired_difference`). Pairing by seed is valid whatever either code did with its
     seeds; it narrows the SE as far as the paired runs share their random streams (at one
     commit a heuristic's runs are the same runs; a revision that changed the key order
     leaves them unrelated, and the paired SE then about equals the independent one)."""
@@ -219,17 +219,6 @@ def comparison(before: dict, after: dict, approaches, paired: bool = False) -> d
         if paired:
             rows[a]["paired"] = paired_difference(after[a]["score"], before[a]["score"])
     return rows
-
-
-def evaluation_seeds_match(before: dict, after: dict) -> bool:
-    """Whether two studies' ``config.json["study"]`` records scored run i of every
-    approach on the same env with the same seed: the same env, test env params, master
-    seed and evaluation batch size (the evaluation keys are
-    ``split(fold_in(PRNGKey(seed + offset), j), eval_batch_size)``, experiments.study).
-    A record without test env params predates the option: it had none."""
-    before, after = ({"test_env_params": [], **r} for r in (before, after))
-    fields = ("env", "test_env_params", "seed", "eval_batch_size")
-    return all(k in before and k in after and before[k] == after[k] for k in fields)
 
 
 def comparison_markdown(rows: dict, before_name: str, after_name: str) -> str:

@@ -213,8 +213,8 @@ def report(config, out):
     if config.compare_to:
         other_path = os.path.join(config.compare_to, EVAL_CKPT)
         other = dict(checkpoint.load(other_path)["results"])
-        paired = reporting.evaluation_seeds_match(_study_record(config.compare_to),
-                                                  _study_record(out))
+        paired = evaluation_seeds_match(_load_record(config.compare_to).get("study", {}),
+                                        _load_record(out).get("study", {}))
         rows = reporting.comparison(other, results, config.approaches, paired)
         text = reporting.comparison_markdown(rows, config.compare_to, out)
         checkpoint.atomic_write_text(os.path.join(out, "comparison.md"), text)
@@ -223,13 +223,24 @@ def report(config, out):
         print(text, end="")
 
 
-def _study_record(out: str) -> dict:
-    """``config.json["study"]`` of the study in ``out`` ({} without one)."""
+def _load_record(out: str, required: bool = False) -> dict:
+    """The study's ``config.json`` in ``out``: {} without one, unless ``required``."""
     path = os.path.join(out, "config.json")
-    if not os.path.exists(path):
+    if not required and not os.path.exists(path):
         return {}
     with open(path) as f:
-        return json.load(f).get("study", {})
+        return json.load(f)
+
+
+def evaluation_seeds_match(before: dict, after: dict) -> bool:
+    """Whether two studies' ``config.json["study"]`` records scored run i of every
+    approach on the same env with the same seed: the same env, test env params, master
+    seed and evaluation batch size (the evaluation keys are
+    ``split(fold_in(PRNGKey(seed + EVAL_SEED_OFFSET), j), eval_batch_size)``, `evaluate`).
+    A record without test env params predates the option: it had none."""
+    before, after = ({"test_env_params": [], **r} for r in (before, after))
+    fields = ("env", "test_env_params", "seed", "eval_batch_size")
+    return all(k in before and k in after and before[k] == after[k] for k in fields)
 
 
 def status(out: str, per: int = 100) -> str:
@@ -242,8 +253,7 @@ def status(out: str, per: int = 100) -> str:
     """
     from experiments.report import mean_se
 
-    with open(os.path.join(out, "config.json")) as f:
-        record = json.load(f)
+    record = _load_record(out, required=True)
     study = record["study"]
     lines = [f"{out}: {study['env']} study ({study['preset']} preset), started "
              f"{record.get('created', '?')} at commit {record.get('git_commit') or 'unknown'}"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from experiments import report
+from experiments import report, study
 
 
 def _results(scores: dict) -> dict:
@@ -92,14 +92,14 @@ def test_evaluation_seeds_match():
     the meta-training options, the approaches and the model do not."""
     base = {"env": "acrobot", "test_env_params": [], "seed": 0, "eval_batch_size": 50,
             "meta": {"batch_size": 10}, "approaches": ["META"]}
-    assert report.evaluation_seeds_match(base, {**base, "meta": {"batch_size": 50},
+    assert study.evaluation_seeds_match(base, {**base, "meta": {"batch_size": 50},
                                                 "approaches": ["K=0", "META"]})
     for change in ({"seed": 1}, {"eval_batch_size": 25}, {"env": "mountaincar"},
                    {"test_env_params": ["link_mass_1=0.9"]}):
-        assert not report.evaluation_seeds_match(base, {**base, **change}), change
-    assert not report.evaluation_seeds_match(base, {})  # no config.json there
+        assert not study.evaluation_seeds_match(base, {**base, **change}), change
+    assert not study.evaluation_seeds_match(base, {})  # no config.json there
     older = {k: v for k, v in base.items() if k != "test_env_params"}  # predates the option
-    assert report.evaluation_seeds_match(older, base)
+    assert study.evaluation_seeds_match(older, base)
 
 
 def test_results_table_groups_studies_by_env(tmp_path, capsys):
