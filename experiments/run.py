@@ -26,7 +26,9 @@ that cannot be trusted or written (no space left), 130 interrupted.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import inspect
 import json
 import os
 import subprocess
@@ -64,9 +66,9 @@ class StudyConfig:
     observation (Acrobot-v1, CartPole-v1, MountainCar-v0, ...; trained and scored on
     gymnax's default params, changed by --train-env-params / --test-env-params). What
     each env declares for the model-fidelity options: ours declare their observation
-    structure and goal test; a gymnax env declares its observation space's bounds
-    (Acrobot-v1 also its (cos, sin) pairs, MountainCar-v0 its left wall) but no goal test,
-    so --dyna.known-termination is refused there. config.json records it."""
+    structure and goal test; a gymnax env declares its observation space's bounds, for
+    Acrobot-v1 also its (cos, sin) pairs and for MountainCar-v0 its left wall, but no goal
+    test, so --dyna.known-termination is refused there. config.json records it."""
     preset: Literal["paper", "paper-literal", "small", "smoke"] = "paper"
     """Defaults: paper (full protocol, with the model variant the ablation picked:
     rlmeta.dyna.PAPER_MODEL_VARIANT; our envs only), paper-literal (full protocol with the
@@ -77,8 +79,8 @@ class StudyConfig:
     test_env_params: tuple[str, ...] = ()
     """Overrides of the test env's params, NAME=VALUE ... (e.g. gravity=12.0 masspole=0.2)."""
     out: str | None = None
-    """Results directory (default: runs/<env>-<preset>; the paper presets': see
-    `output_dir`)."""
+    """Results directory (default: runs/<env>-<preset>; the paper presets': see the
+    function `output_dir`)."""
     stage: Literal["all", "train", "evaluate", "report", "status"] = "all"
     """Which stage(s) to run; ``status`` prints the progress of the study in --out and
     changes nothing (also while the study runs)."""
@@ -307,14 +309,46 @@ def _cli(argv, default, description=__doc__):
 
         on_parse_error, failure = _errors.on_parse_error, _errors.InstantiationFailure
     except (ImportError, AttributeError):  # another tyro: its own error box
-        return tyro.cli(type(default), default=default, args=argv, description=description)
+        with _dedented_field_docstrings():
+            return tyro.cli(type(default), default=default, args=argv,
+                            description=description)
 
     def hook(event):
         if isinstance(event, failure):
             raise _Rejected(event.message)
 
-    with on_parse_error(hook):
+    with on_parse_error(hook), _dedented_field_docstrings():
         return tyro.cli(type(default), default=default, args=argv, description=description)
+
+
+@contextlib.contextmanager
+def _dedented_field_docstrings():
+    """While tyro builds the CLI, field docstrings reach it dedented, so that ``--help``
+    rewraps each one as a paragraph at the terminal's width.
+
+    tyro (1.0.17) takes a field's docstring from ``docstring_parser.parse_from_object``,
+    which keeps the source's indentation on continuation lines, and joins single line
+    breaks only before a letter, so each source line became a help line (ragged at 80
+    columns). `inspect.cleandoc` on each description restores what tyro expects. A line
+    break before a non-letter tyro keeps (for lists), so a continuation line of a
+    field's help starts with a letter.
+    """
+    import docstring_parser
+
+    parse = docstring_parser.parse_from_object
+
+    def parse_dedented(obj):
+        parsed = parse(obj)
+        for param in parsed.params:
+            if param.description:
+                param.description = inspect.cleandoc(param.description)
+        return parsed
+
+    docstring_parser.parse_from_object = parse_dedented
+    try:
+        yield
+    finally:
+        docstring_parser.parse_from_object = parse
 
 
 def _qualify(message: str, argv) -> str:

@@ -67,8 +67,8 @@ class MetaConfig:
     """Metareasoner hyperparameters (defaults: the paper's appendix 10.3).
 
     Attributes:
-      dqn: the meta-DQN ([64, 32], Adam 1e-4, batch 32, gamma 0.99, double Q). Its
-        ``target_update_period`` is unused: targets are copied by meta-episode count.
+      dqn: the meta-DQN ([64, 32], Adam 1e-4, batch 32, gamma 0.99, double Q). Its field
+        target_update_period is unused: targets are copied by meta-episode count.
       updates_per_transition: gradient updates per meta-transition (10).
       target_copy_episodes: copy online -> target every this many meta-episodes.
       epsilon_start, epsilon_end, epsilon_decay_begin, epsilon_decay_episodes: epsilon

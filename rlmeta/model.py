@@ -126,13 +126,13 @@ class ModelConfig:
       batch_size: minibatch size.
       max_epochs: cap on epochs per training (early stopping usually ends sooner).
       validation_chunk: rows per step of the validation pass (memory/speed only).
-      compaction: how training batches under `jax.vmap` (speed only; see
-        `rlmeta.compaction`).
-      terminal_loss: the terminal head's loss: ``"bce"`` (the paper's) or
-        ``"balanced"`` (positives weighted by #negatives / #positives of D).
-      terminal_threshold: the terminal head's decision threshold: ``"fixed"``
-        (probability 0.5, the paper's) or ``"f1"`` (the F1-maximising one on D's
-        validation rows, chosen after each training).
+      compaction: how training batches under `jax.vmap` (speed only; see the
+        module `rlmeta.compaction`).
+      terminal_loss: the terminal head's loss, ``"bce"`` (the paper's) or
+        the ``"balanced"`` one (positives weighted by #negatives / #positives of D).
+      terminal_threshold: the terminal head's decision threshold, ``"fixed"`` at
+        probability 0.5 (the paper's) or ``"f1"``, the F1-maximising one on D's
+        validation rows, chosen after each training.
     """
 
     delta_hidden: tuple[int, ...] = (32, 16)

@@ -131,8 +131,14 @@ def test_different_study_in_out_dir(run_env, smoke_acrobot):
 
 
 def test_help_lists_options(run_env):
-    result = cli(["--help"], run_env, timeout=120)
+    # 120 columns: one column of options, help text 111 wide, wider than a source line.
+    result = cli(["--help"], {**run_env, "COLUMNS": "120"}, timeout=120)
     assert result.returncode == 0
     for option in ["--env", "--preset", "--out", "--meta-episodes", "--dyna.total-steps",
                    "--meta.batch-size", "--eval-runs"]:
         assert option in result.stdout
+    # A field's docstring is rewrapped as one paragraph, not printed line by line: these
+    # words straddle a line break of StudyConfig.env's and ModelConfig.terminal_threshold's.
+    lines = result.stdout.splitlines()
+    for words in ["scored on paper-test), or gymnax:<id>", "one on D's validation rows"]:
+        assert any(words in line for line in lines), words
