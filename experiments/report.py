@@ -203,10 +203,11 @@ def comparison(before: dict, after: dict, approaches, paired: bool = False) -> d
     n, mean and SE of each, the difference after - before, its SE as of independent
     samples and whether it is within two SEs. With ``paired`` (the two evaluations used
     the same seeds, `experiments.study.evaluation_seeds_match`) also ``paired``: after -
-    before run by run (`paired_difference`). Pairing by seed is valid whatever either code did with its
-    seeds; it narrows the SE as far as the paired runs share their random streams (at one
-    commit a heuristic's runs are the same runs; a revision that changed the key order
-    leaves them unrelated, and the paired SE then about equals the independent one)."""
+    before run by run (`paired_difference`). Pairing by seed is valid whatever either
+    code did with its seeds; it narrows the SE as far as the paired runs share their
+    random streams (at one commit a heuristic's runs are the same runs; a revision that
+    changed the key order leaves them unrelated, and the paired SE then about equals the
+    independent one)."""
     rows = {}
     for a in approaches:
         if a not in before or a not in after:

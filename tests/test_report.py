@@ -93,7 +93,7 @@ def test_evaluation_seeds_match():
     base = {"env": "acrobot", "test_env_params": [], "seed": 0, "eval_batch_size": 50,
             "meta": {"batch_size": 10}, "approaches": ["META"]}
     assert study.evaluation_seeds_match(base, {**base, "meta": {"batch_size": 50},
-                                                "approaches": ["K=0", "META"]})
+                                               "approaches": ["K=0", "META"]})
     for change in ({"seed": 1}, {"eval_batch_size": 25}, {"env": "mountaincar"},
                    {"test_env_params": ["link_mass_1=0.9"]}):
         assert not study.evaluation_seeds_match(base, {**base, **change}), change
