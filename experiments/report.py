@@ -75,10 +75,12 @@ def bootstrap_ci(x, statistic, confidence: float = 0.95) -> tuple[float, float]:
 def analysis(env: str, results: dict, approaches) -> dict:
     """Per approach: n, mean, SE, median, IQM and its 95% bootstrap CI, fraction of failed
     runs, and the last learning-curve point (the greedy evaluation at the end of the last
-    phase, before the final planning) beside the final score. Then META minus each other
-    approach, paired over the common evaluation seeds (run i of every approach shares its
-    seed): mean difference, its SE and 95% bootstrap CI."""
-    out = {"per_approach": {}, "paired_vs_meta": {}}
+    phase, before the final planning) beside the final score. Then two sets of paired
+    differences over the common evaluation seeds (run i of every approach shares its
+    seed), each with its SE and 95% bootstrap CI: every other approach minus model-free
+    K=0 (what rollouts gain, ``paired_vs_model_free``) and META minus every other approach
+    (``paired_vs_meta``)."""
+    out = {"per_approach": {}, "paired_vs_model_free": {}, "paired_vs_meta": {}}
     for a in approaches:
         score = np.asarray(results[a]["score"], np.float64)
         m, se = mean_se(score)
@@ -91,6 +93,11 @@ def analysis(env: str, results: dict, approaches) -> dict:
             curve = np.asarray(results[a]["stats.eval_return"], np.float64)[:, -1]
             record["last_curve_point"], record["last_curve_point_se"] = mean_se(curve)
         out["per_approach"][a] = record
+    if MODEL_FREE in approaches:
+        for a in approaches:
+            if a != MODEL_FREE:
+                out["paired_vs_model_free"][a] = paired_difference(
+                    results[a]["score"], results[MODEL_FREE]["score"])
     if "META" in approaches:
         meta = np.asarray(results["META"]["score"], np.float64)
         for a in approaches:
@@ -98,6 +105,10 @@ def analysis(env: str, results: dict, approaches) -> dict:
                 continue
             out["paired_vs_meta"][a] = paired_difference(meta, results[a]["score"])
     return out
+
+
+# The model-free baseline that the paired gains of rollouts are measured against.
+MODEL_FREE = "K=0"
 
 
 def paired_difference(x, y) -> dict:
@@ -111,6 +122,12 @@ def paired_difference(x, y) -> dict:
     low, high = bootstrap_ci(diff, lambda v, axis=-1: np.mean(v, axis=axis))
     return {"n": int(n), "mean": m, "se": se, "ci95": [low, high],
             "exceeds_2se": bool(abs(m) > 2 * se)}
+
+
+def _paired_rows(paired: dict) -> str:
+    """Markdown rows ``| name | n | mean ± SE [CI] |`` of `paired_difference` results."""
+    return "".join(f"| {a} | {r['n']} | {r['mean']:+.1f} ± {r['se']:.1f} "
+                   f"[{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}] |\n" for a, r in paired.items())
 
 
 def _percent(fraction) -> str:
@@ -128,13 +145,17 @@ def analysis_markdown(env: str, stats: dict) -> str:
                     f"{r['iqm']:.1f} [{r['iqm_ci95'][0]:.1f}, {r['iqm_ci95'][1]:.1f}] | "
                     f"{_percent(r['failed_fraction'])} | {last} |")
     text = "\n".join(rows) + "\n"
+    gains = stats.get("paired_vs_model_free", {})  # absent in analyses saved before it
+    if gains:
+        text += (f"\nEach approach minus model-free {MODEL_FREE}, paired over the common "
+                 "evaluation seeds (mean ± SE [95% bootstrap CI]):\n\n"
+                 f"| approach | n | it - {MODEL_FREE} |\n|---|---|---|\n"
+                 + _paired_rows(gains))
     paired = stats["paired_vs_meta"]
     if paired:
         text += ("\nMETA minus each approach, paired over the common evaluation seeds "
-                 "(mean ± SE [95% bootstrap CI]):\n\n| vs | n | META - it |\n|---|---|---|\n")
-        for a, r in paired.items():
-            text += (f"| {a} | {r['n']} | {r['mean']:+.1f} ± {r['se']:.1f} "
-                     f"[{r['ci95'][0]:+.1f}, {r['ci95'][1]:+.1f}] |\n")
+                 "(mean ± SE [95% bootstrap CI]):\n\n| vs | n | META - it |\n|---|---|---|\n"
+                 + _paired_rows(paired))
         better = [a for a, r in paired.items() if r["exceeds_2se"] and r["mean"] > 0]
         worse = [a for a, r in paired.items() if r["exceeds_2se"] and r["mean"] < 0]
         within = [a for a in paired if a not in better + worse]

@@ -34,8 +34,15 @@ def test_iqm_failures_curve_point_and_paired_differences():
     diff = scores["META"] - scores["K=16"]
     np.testing.assert_allclose(vs_k16["se"], diff.std(ddof=1) / np.sqrt(40))
     assert vs_k16["ci95"][0] < vs_k16["mean"] < vs_k16["ci95"][1] and vs_k16["exceeds_2se"]
+    # What rollouts gain: every other approach minus K=0, the same pairing the other way.
+    gains = stats["paired_vs_model_free"]
+    assert list(gains) == ["K=16", "META"]
+    assert gains["META"]["mean"] == vs_k0["mean"] and gains["META"]["ci95"] == [10.0, 10.0]
+    np.testing.assert_allclose(gains["K=16"]["mean"], np.mean(scores["K=16"] - base))
     text = report.analysis_markdown("acrobot", stats)
     assert "META on acrobot: higher than K=0, K=16 by more than two SEs." in text
+    assert "| approach | n | it - K=0 |" in text
+    assert "| META | 40 | +10.0 ± 0.0 [+10.0, +10.0] |" in text
     # Bootstrap CIs are reproducible (fixed seed).
     assert report.analysis("acrobot", _results(scores), ["K=0", "K=16", "META"]) == stats
 
