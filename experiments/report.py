@@ -367,6 +367,41 @@ def kstep_errors(records: dict) -> np.ndarray:
                      for k in HORIZONS], axis=-1)
 
 
+# The per-phase diagnostics that results.md tabulates: (field of PhaseStats, row label).
+DIAGNOSTICS_ROWS = (
+    ("terminal_recall", "terminal recall"),
+    ("terminal_precision", "terminal precision"),
+    ("terminal_predicted_rate", "terminal predicted rate"),
+    ("terminal_true_rate", "terminal true rate"),
+    ("one_step_state_error", "one-step state error"),
+    ("one_step_out_of_bounds", "one-step off-space fraction"),
+    ("kstep_state_error_8", "8-step open-loop state error"),
+    ("kstep_state_error_32", "32-step open-loop state error"),
+)
+
+
+def diagnostics_table(records: dict) -> dict:
+    """Per phase, the mean over a cell's runs of each `DIAGNOSTICS_ROWS` field
+    (``{field: [phases]}``; NaN where no run defines it, as precision with no predicted
+    terminal). The terminal rule is measured on D's validation rows; the errors are
+    standardised state RMS (`rlmeta.diagnostics`)."""
+    return {field: _nanmean(records[f"stats.{field}"]).tolist()
+            for field, _ in DIAGNOSTICS_ROWS if f"stats.{field}" in records}
+
+
+def diagnostics_markdown(table: dict) -> str:
+    """`diagnostics_table` as markdown, one column per phase ("-" for NaN)."""
+    if not table:
+        return "No diagnostics recorded.\n"
+    n = len(next(iter(table.values())))
+    text = "| phase | " + " | ".join(str(i + 1) for i in range(n)) + " |\n|---|" + "---|" * n
+    for field, label in DIAGNOSTICS_ROWS:
+        if field in table:
+            text += f"\n| {label} | " + " | ".join(
+                "-" if np.isnan(v) else f"{v:.3f}" for v in table[field]) + " |"
+    return text + "\n"
+
+
 def diagnostics_figure(records: dict, title: str, out: str, name: str) -> str:
     """The model diagnostics of one cell's runs (mean over runs): the k-step state error
     against k, one line per phase; the rollouts' terminal recall and precision per phase."""
@@ -408,9 +443,17 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     summary = {a: dict(zip(("mean", "se"), mean_se(results[a]["score"]))) for a in approaches}
     stats = analysis(config.env, results, approaches)
     sched = schedule({a: results[a] for a in approaches})  # in the study's order
+    # The model diagnostics of the approach that plans the most (META where scored).
+    with_diagnostics = [a for a in approaches if has_diagnostics(results[a])]
+    shown = None
+    if with_diagnostics:
+        shown = "META" if "META" in with_diagnostics else max(
+            with_diagnostics, key=lambda a: float(np.mean(results[a]["rollout_lengths"])))
+    diagnostics = diagnostics_table(results[shown]) if shown else None
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
         "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
         "meta_schedule": sched,
+        "model_diagnostics": {"approach": shown, "per_phase": diagnostics} if shown else None,
         "paper": PAPER_TABLE.get(config.env),
         "runs": {a: _jsonable(results[a]) for a in approaches},
         "meta_training": _jsonable(train_records) if train_records else None,
@@ -437,11 +480,7 @@ def write_all(config, out: str, results: dict, train_records) -> None:
     labels = (split_label(config, "train"), split_label(config, "test"))
     pngs = figures(config.env, {a: results[a] for a in approaches}, train_records, out,
                    config.dyna.max_rollout_length, labels)
-    # The model diagnostics of the approach that plans the most (META where scored).
-    with_diagnostics = [a for a in approaches if has_diagnostics(results[a])]
-    if with_diagnostics:
-        shown = "META" if "META" in with_diagnostics else max(
-            with_diagnostics, key=lambda a: float(np.mean(results[a]["rollout_lengths"])))
+    if shown:
         pngs.append(diagnostics_figure(
             results[shown], f"{config.env} ({labels[1]}): model diagnostics, {shown} runs",
             out, "model_diagnostics.png"))
@@ -455,6 +494,10 @@ def write_all(config, out: str, results: dict, train_records) -> None:
           f"{paper}\n\n{table}\n## Analysis\n\n{analysis_markdown(config.env, stats)}\n"
           + (f"## META's K schedule (`{labels[1]}`)\n\n{schedule_markdown(config.env, sched)}\n"
              if sched else "")
+          + (f"## Model diagnostics per phase, {shown}'s runs (`{labels[1]}`)\n\nMean over "
+             "runs; the rollouts' terminal rule on D's validation rows, standardised state "
+             "RMS errors (one-step on D's validation rows, open-loop along real sequences)."
+             f"\n\n{diagnostics_markdown(diagnostics)}\n" if shown else "")
           + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
     atomic_write_text(os.path.join(out, "results.md"), md)
     print(table)

@@ -61,8 +61,13 @@ def check_outputs(out, env_name, paper=True):
     for field in ("terminal_recall", "terminal_precision", "one_step_state_error",
                   "kstep_state_error_1", "kstep_state_error_32", "kstep_unit_circle_error_16"):
         assert all(row[field] != "" for row in phases), field
+    # META's per-phase diagnostics, tabulated in results.json and results.md.
+    assert results["model_diagnostics"]["approach"] == "META"
+    assert all(len(v) == 3 for v in results["model_diagnostics"]["per_phase"].values())
     md = open(os.path.join(out, "results.md")).read()
     assert ("| paper (n = 100) |" in md) == paper and "META" in md
+    assert "## Model diagnostics per phase, META's runs" in md and "| terminal recall |" in md
+    assert "| approach | n | it - K=0 |" in md
     for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png",
                 "model_diagnostics.png"]:
         with open(os.path.join(out, "figures", png), "rb") as f:

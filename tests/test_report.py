@@ -170,3 +170,18 @@ def test_meta_schedule_against_the_heuristics():
     text = report.schedule_markdown("mountaincar", sched)
     assert "Nearest: INC-DEC." in text and "similar to INC-DEC" in text
     assert report.schedule({"K=0": results["K=0"]}) is None
+
+
+def test_model_diagnostics_per_phase():
+    # 2 runs x 3 phases; precision undefined (NaN) in phase 1 of both runs, and in phase 2
+    # of one run only: the mean skips the NaN.
+    records = {"stats.terminal_precision": np.array([[np.nan, 0.5, 0.8], [np.nan, np.nan, 0.6]]),
+               "stats.kstep_state_error_32": np.array([[0.2, 0.4, 0.6], [0.4, 0.6, 0.8]])}
+    table = report.diagnostics_table(records)
+    assert list(table) == ["terminal_precision", "kstep_state_error_32"]  # the rows' order
+    np.testing.assert_allclose(table["terminal_precision"], [np.nan, 0.5, 0.7])
+    np.testing.assert_allclose(table["kstep_state_error_32"], [0.3, 0.5, 0.7])
+    text = report.diagnostics_markdown(table)
+    assert "| phase | 1 | 2 | 3 |" in text
+    assert "| terminal precision | - | 0.500 | 0.700 |" in text
+    assert "| 32-step open-loop state error | 0.300 | 0.500 | 0.700 |" in text
