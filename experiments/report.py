@@ -367,6 +367,29 @@ def kstep_errors(records: dict) -> np.ndarray:
                      for k in HORIZONS], axis=-1)
 
 
+def meta_training_blocks(train_records: dict, block: int = 100) -> dict:
+    """The metareasoner's training in consecutive blocks of ``block`` meta-episodes (the
+    last may be shorter): per block, the first and last meta-episode (1-based), the mean
+    final score on the training envs, the mean K over its decisions and the mean epsilon."""
+    score = np.asarray(train_records["score"], np.float64)
+    ks = np.asarray(train_records["rollout_lengths"], np.float64)  # [episodes, decisions]
+    epsilon = np.asarray(train_records["epsilon"], np.float64)
+    starts = range(0, len(score), block)
+    return {"first": [i + 1 for i in starts],
+            "last": [min(i + block, len(score)) for i in starts],
+            "score": [float(score[i:i + block].mean()) for i in starts],
+            "mean_k": [float(ks[i:i + block].mean()) for i in starts],
+            "epsilon": [float(epsilon[i:i + block].mean()) for i in starts]}
+
+
+def meta_training_markdown(blocks: dict) -> str:
+    """`meta_training_blocks` as markdown, one row per block."""
+    return ("| meta-episodes | score | mean K | epsilon |\n|---|---|---|---|\n" + "".join(
+        f"| {a}-{b} | {s:.1f} | {k:.1f} | {e:.2f} |\n" for a, b, s, k, e in zip(
+            blocks["first"], blocks["last"], blocks["score"], blocks["mean_k"],
+            blocks["epsilon"])))
+
+
 # The per-phase diagnostics that results.md tabulates: (field of PhaseStats, row label).
 DIAGNOSTICS_ROWS = (
     ("terminal_recall", "terminal recall"),
@@ -450,10 +473,12 @@ def write_all(config, out: str, results: dict, train_records) -> None:
         shown = "META" if "META" in with_diagnostics else max(
             with_diagnostics, key=lambda a: float(np.mean(results[a]["rollout_lengths"])))
     diagnostics = diagnostics_table(results[shown]) if shown else None
+    blocks = meta_training_blocks(train_records) if train_records else None
     atomic_write_text(os.path.join(out, "results.json"), json.dumps({
         "env": config.env, "preset": config.preset, "summary": summary, "analysis": stats,
         "meta_schedule": sched,
         "model_diagnostics": {"approach": shown, "per_phase": diagnostics} if shown else None,
+        "meta_training_blocks": blocks,
         "paper": PAPER_TABLE.get(config.env),
         "runs": {a: _jsonable(results[a]) for a in approaches},
         "meta_training": _jsonable(train_records) if train_records else None,
@@ -498,6 +523,9 @@ def write_all(config, out: str, results: dict, train_records) -> None:
              "runs; the rollouts' terminal rule on D's validation rows, standardised state "
              "RMS errors (one-step on D's validation rows, open-loop along real sequences)."
              f"\n\n{diagnostics_markdown(diagnostics)}\n" if shown else "")
+          + (f"## Meta-training (`{labels[0]}`)\n\nPer block of meta-episodes (epsilon-"
+             "greedy): the mean final score, the mean K over the decisions, the mean "
+             f"epsilon.\n\n{meta_training_markdown(blocks)}\n" if blocks else "")
           + "".join(f"![{os.path.basename(p)}](figures/{os.path.basename(p)})\n" for p in pngs))
     atomic_write_text(os.path.join(out, "results.md"), md)
     print(table)

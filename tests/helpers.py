@@ -68,6 +68,7 @@ def check_outputs(out, env_name, paper=True):
     assert ("| paper (n = 100) |" in md) == paper and "META" in md
     assert "## Model diagnostics per phase, META's runs" in md and "| terminal recall |" in md
     assert "| approach | n | it - K=0 |" in md
+    assert results["meta_training_blocks"]["last"] == [4] and "| 1-4 |" in md
     for png in ["learning_curves.png", "meta_rollout_length.png", "meta_training.png",
                 "model_diagnostics.png"]:
         with open(os.path.join(out, "figures", png), "rb") as f:

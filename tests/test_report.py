@@ -185,3 +185,17 @@ def test_model_diagnostics_per_phase():
     assert "| phase | 1 | 2 | 3 |" in text
     assert "| terminal precision | - | 0.500 | 0.700 |" in text
     assert "| 32-step open-loop state error | 0.300 | 0.500 | 0.700 |" in text
+
+
+def test_meta_training_in_blocks():
+    # 5 meta-episodes of 2 decisions in blocks of 2: the last block has one episode.
+    records = {"score": np.array([-200.0, -190.0, -180.0, -170.0, -100.0]),
+               "rollout_lengths": np.array([[0, 2], [2, 4], [4, 6], [6, 8], [16, 32]]),
+               "epsilon": np.array([1.0, 0.8, 0.6, 0.4, 0.2])}
+    blocks = report.meta_training_blocks(records, block=2)
+    assert blocks["first"] == [1, 3, 5] and blocks["last"] == [2, 4, 5]
+    np.testing.assert_allclose(blocks["score"], [-195.0, -175.0, -100.0])
+    np.testing.assert_allclose(blocks["mean_k"], [2.0, 6.0, 24.0])
+    np.testing.assert_allclose(blocks["epsilon"], [0.9, 0.5, 0.2])
+    text = report.meta_training_markdown(blocks)
+    assert "| 3-4 | -175.0 | 6.0 | 0.50 |" in text and "| 5-5 | -100.0 | 24.0 | 0.20 |" in text
