@@ -72,6 +72,10 @@ def bootstrap_ci(x, statistic, confidence: float = 0.95) -> tuple[float, float]:
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+# The model-free baseline that the paired gains of rollouts are measured against.
+MODEL_FREE = "K=0"
+
+
 def analysis(env: str, results: dict, approaches) -> dict:
     """Per approach: n, mean, SE, median, IQM and its 95% bootstrap CI, fraction of failed
     runs, and the last learning-curve point (the greedy evaluation at the end of the last
@@ -107,10 +111,6 @@ def analysis(env: str, results: dict, approaches) -> dict:
     return out
 
 
-# The model-free baseline that the paired gains of rollouts are measured against.
-MODEL_FREE = "K=0"
-
-
 def paired_difference(x, y) -> dict:
     """``x - y`` paired run by run over their common first n runs (run i of each shares
     its evaluation seed): n, mean difference, its SE, its 95% bootstrap CI and whether it
@@ -122,6 +122,10 @@ def paired_difference(x, y) -> dict:
     low, high = bootstrap_ci(diff, lambda v, axis=-1: np.mean(v, axis=axis))
     return {"n": int(n), "mean": m, "se": se, "ci95": [low, high],
             "exceeds_2se": bool(abs(m) > 2 * se)}
+
+
+# What a `_paired_rows` cell shows, as the sentences above its tables say it.
+_PAIRED_STATISTICS = "(mean ± SE [95% bootstrap CI])"
 
 
 def _paired_rows(paired: dict) -> str:
@@ -148,13 +152,13 @@ def analysis_markdown(env: str, stats: dict) -> str:
     gains = stats.get("paired_vs_model_free", {})  # absent in analyses saved before it
     if gains:
         text += (f"\nEach approach minus model-free {MODEL_FREE}, paired over the common "
-                 "evaluation seeds (mean ± SE [95% bootstrap CI]):\n\n"
+                 f"evaluation seeds {_PAIRED_STATISTICS}:\n\n"
                  f"| approach | n | it - {MODEL_FREE} |\n|---|---|---|\n"
                  + _paired_rows(gains))
     paired = stats["paired_vs_meta"]
     if paired:
         text += ("\nMETA minus each approach, paired over the common evaluation seeds "
-                 "(mean ± SE [95% bootstrap CI]):\n\n| vs | n | META - it |\n|---|---|---|\n"
+                 f"{_PAIRED_STATISTICS}:\n\n| vs | n | META - it |\n|---|---|---|\n"
                  + _paired_rows(paired))
         better = [a for a, r in paired.items() if r["exceeds_2se"] and r["mean"] > 0]
         worse = [a for a, r in paired.items() if r["exceeds_2se"] and r["mean"] < 0]
@@ -199,14 +203,23 @@ def schedule(results: dict) -> dict | None:
             "nearest": min(distance, key=distance.get) if distance else None}
 
 
+def _per_index_table(index: str, rows) -> str:
+    """A markdown table with one column per index (decision or phase, from 1) and one row
+    per ``(label, cells)`` in ``rows``, each cell already formatted."""
+    rows = list(rows)
+    n = len(rows[0][1])
+    lines = ["| " + " | ".join([index] + [str(i + 1) for i in range(n)]) + " |",
+             "|---|" + "---|" * n]
+    lines += ["| " + " | ".join([label] + list(cells)) + " |" for label, cells in rows]
+    return "\n".join(lines) + "\n"
+
+
 def schedule_markdown(env: str, sched: dict) -> str:
     """`schedule` as markdown: the per-decision table, the distances, the paper's words."""
-    n = len(sched["mean"])
-    text = ("| decision | " + " | ".join(str(i + 1) for i in range(n)) + " |\n|---|"
-            + "---|" * n + "\n| mean K | " + " | ".join(f"{m:.1f}" for m in sched["mean"])
-            + " |\n| SD | " + " | ".join(f"{v:.1f}" for v in sched["sd"])
-            + " |\n| runs at K = 0 | " + " | ".join(_percent(z) for z in sched["at_zero"])
-            + " |\n")
+    text = _per_index_table("decision", [
+        ("mean K", [f"{m:.1f}" for m in sched["mean"]]),
+        ("SD", [f"{v:.1f}" for v in sched["sd"]]),
+        ("runs at K = 0", [_percent(z) for z in sched["at_zero"]])])
     if sched["distance"]:
         text += ("\nMean |K_META - K_heuristic| over decisions: " + ", ".join(
             f"{a} {d:.1f}" for a, d in sorted(sched["distance"].items(), key=lambda x: x[1]))
@@ -416,13 +429,9 @@ def diagnostics_markdown(table: dict) -> str:
     """`diagnostics_table` as markdown, one column per phase ("-" for NaN)."""
     if not table:
         return "No diagnostics recorded.\n"
-    n = len(next(iter(table.values())))
-    text = "| phase | " + " | ".join(str(i + 1) for i in range(n)) + " |\n|---|" + "---|" * n
-    for field, label in DIAGNOSTICS_ROWS:
-        if field in table:
-            text += f"\n| {label} | " + " | ".join(
-                "-" if np.isnan(v) else f"{v:.3f}" for v in table[field]) + " |"
-    return text + "\n"
+    return _per_index_table("phase", [
+        (label, ["-" if np.isnan(v) else f"{v:.3f}" for v in table[field]])
+        for field, label in DIAGNOSTICS_ROWS if field in table])
 
 
 def diagnostics_figure(records: dict, title: str, out: str, name: str) -> str:
