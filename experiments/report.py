@@ -280,6 +280,41 @@ def comparison_markdown(rows: dict, before_name: str, after_name: str) -> str:
     return text
 
 
+def schedule_comparison_markdown(before: dict | None, after: dict | None) -> str:
+    """Two studies' META K schedules (`schedule` of each) in one per-decision table, and
+    the mean absolute difference of their mean K per decision; "" unless both scored META
+    over the same number of decisions."""
+    if before is None or after is None or len(before["mean"]) != len(after["mean"]):
+        return ""
+    gap = float(np.abs(np.subtract(after["mean"], before["mean"])).mean())
+    return ("META's K schedule on the evaluation runs, before and after:\n\n"
+            + _per_index_table("decision", [
+                ("mean K, before", [f"{m:.1f}" for m in before["mean"]]),
+                ("mean K, after", [f"{m:.1f}" for m in after["mean"]]),
+                ("runs at K = 0, before", [_percent(z) for z in before["at_zero"]]),
+                ("runs at K = 0, after", [_percent(z) for z in after["at_zero"]])])
+            + f"\nMean |K_after - K_before| over decisions: {gap:.1f}; mean K "
+            f"{before['overall_mean']:.1f} before, {after['overall_mean']:.1f} after.\n")
+
+
+def meta_training_comparison_markdown(before: dict | None, after: dict | None) -> str:
+    """Two studies' `meta_training_blocks` side by side, one row per block of
+    meta-episodes ("-" where one study has no such block); "" unless both have them."""
+    if before is None or after is None:
+        return ""
+    # {(first, last): (score, mean K)} per study, cells formatted.
+    by_span = [{span: (f"{score:.1f}", f"{k:.1f}") for span, score, k in zip(
+        zip(blocks["first"], blocks["last"]), blocks["score"], blocks["mean_k"])}
+        for blocks in (before, after)]
+    text = ("Meta-training per block of meta-episodes (epsilon-greedy, on the training "
+            "envs), before and after:\n\n| meta-episodes | score, before | score, after | "
+            "mean K, before | mean K, after |\n|---|---|---|---|---|\n")
+    for span in sorted(set(by_span[0]) | set(by_span[1])):
+        (s0, k0), (s1, k1) = (rows.get(span, ("-", "-")) for rows in by_span)
+        text += f"| {span[0]}-{span[1]} | {s0} | {s1} | {k0} | {k1} |\n"
+    return text
+
+
 def table_markdown(env: str, results: dict, approaches) -> str:
     """A markdown table in the layout of the paper's Table 1, ours above the paper's."""
     cols = [a for a in approaches if a in results]

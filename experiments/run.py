@@ -108,8 +108,9 @@ class StudyConfig:
     """The metareasoner."""
     compare_to: str | None = None
     """After the report, compare this study's final scores with another study's (its
-    results directory), approach by approach: comparison.md / .json here. E.g. the same
-    evaluation at two revisions of the code (docs/studies.md)."""
+    results directory), approach by approach, then META's K schedules and the
+    meta-training of both: comparison.md / .json here. E.g. the same evaluation at two
+    revisions of the code, or two meta-batch sizes (docs/studies.md)."""
     allow_code_change: bool = False
     """Resume a study although rlmeta/, experiments/ or jax changed since it started; the
     change is recorded in its config.json (docs/studies.md)."""

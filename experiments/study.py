@@ -217,9 +217,25 @@ def report(config, out):
                                         _load_record(out).get("study", {}))
         rows = reporting.comparison(other, results, config.approaches, paired)
         text = reporting.comparison_markdown(rows, config.compare_to, out)
+        # How META got there: its K schedules and the meta-training of each study.
+        other_train = os.path.join(config.compare_to, TRAIN_CKPT)
+        other_records = (dict(checkpoint.load(other_train)["records"])
+                         if os.path.exists(other_train) else None)
+        schedules = {"before": reporting.schedule(other), "after": reporting.schedule(results)}
+        blocks = {"before": reporting.meta_training_blocks(other_records)
+                  if other_records else None,
+                  "after": reporting.meta_training_blocks(train_records)
+                  if train_records else None}
+        for part in (reporting.schedule_comparison_markdown(schedules["before"],
+                                                            schedules["after"]),
+                     reporting.meta_training_comparison_markdown(blocks["before"],
+                                                                 blocks["after"])):
+            if part:
+                text += "\n" + part
         checkpoint.atomic_write_text(os.path.join(out, "comparison.md"), text)
         checkpoint.atomic_write_text(os.path.join(out, "comparison.json"), json.dumps(
-            {"before": config.compare_to, "after": out, "approaches": rows}, indent=2))
+            {"before": config.compare_to, "after": out, "approaches": rows,
+             "meta_schedule": schedules, "meta_training_blocks": blocks}, indent=2))
         print(text, end="")
 
 

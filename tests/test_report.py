@@ -199,3 +199,33 @@ def test_meta_training_in_blocks():
     np.testing.assert_allclose(blocks["epsilon"], [0.9, 0.5, 0.2])
     text = report.meta_training_markdown(blocks)
     assert "| 3-4 | -175.0 | 6.0 | 0.50 |" in text and "| 5-5 | -100.0 | 24.0 | 0.20 |" in text
+
+
+def test_schedule_and_meta_training_side_by_side():
+    """Two studies' META schedules per decision with their mean absolute gap, and their
+    meta-training blocks row by row ("-" where one study has no such block); nothing
+    where one study lacks META or its training records, or the decisions differ."""
+    def scored(ks):
+        return {"META": {"rollout_lengths": np.array(ks)},
+                "K=0": {"rollout_lengths": np.zeros_like(np.array(ks))}}
+    before = report.schedule(scored([[0, 2, 4], [0, 6, 8]]))  # mean 0, 4, 6
+    after = report.schedule(scored([[0, 0, 0], [2, 4, 6]]))  # mean 1, 2, 3
+    text = report.schedule_comparison_markdown(before, after)
+    assert "| mean K, before | 0.0 | 4.0 | 6.0 |" in text
+    assert "| mean K, after | 1.0 | 2.0 | 3.0 |" in text
+    assert "| runs at K = 0, before | 100% | 0% | 0% |" in text
+    assert "| runs at K = 0, after | 50% | 50% | 50% |" in text
+    assert "Mean |K_after - K_before| over decisions: 2.0;" in text  # (1 + 2 + 3) / 3
+    assert report.schedule_comparison_markdown(before, None) == ""
+    assert report.schedule_comparison_markdown(
+        before, report.schedule(scored([[0, 2], [0, 6]]))) == ""
+
+    def blocks(n):
+        return report.meta_training_blocks(
+            {"score": -np.arange(n, dtype=float), "rollout_lengths": np.full((n, 2), 4.0),
+             "epsilon": np.ones(n)}, block=2)
+    text = report.meta_training_comparison_markdown(blocks(4), blocks(6))
+    assert "| 1-2 | -0.5 | -0.5 | 4.0 | 4.0 |" in text
+    assert "| 3-4 | -2.5 | -2.5 | 4.0 | 4.0 |" in text
+    assert "| 5-6 | - | -4.5 | - | 4.0 |" in text
+    assert report.meta_training_comparison_markdown(None, blocks(4)) == ""

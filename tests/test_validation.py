@@ -266,13 +266,18 @@ def stages(monkeypatch):
 
 
 def _finish(out, config):
-    """Write train and evaluate checkpoints of a finished study (tiny fake arrays)."""
+    """Write train and evaluate checkpoints of a finished study (tiny fake arrays: every
+    K is 0)."""
     b = config.meta.batch_size
+    decisions = config.dyna.total_steps // config.dyna.phase_steps
     checkpoint.save(os.path.join(out, study.TRAIN_CKPT),
                     {"meta": {}, "next_batch": config.meta_episodes // b,
-                     "records": {"score": np.zeros(config.meta_episodes)}})
+                     "records": {"score": np.zeros(config.meta_episodes),
+                                 "rollout_lengths": np.zeros((config.meta_episodes, decisions)),
+                                 "epsilon": np.ones(config.meta_episodes)}})
     checkpoint.save(os.path.join(out, study.EVAL_CKPT),
-                    {"results": {a: {"score": np.zeros(config.eval_runs)}
+                    {"results": {a: {"score": np.zeros(config.eval_runs),
+                                     "rollout_lengths": np.zeros((config.eval_runs, decisions))}
                                  for a in config.approaches}})
 
 
@@ -303,7 +308,13 @@ def test_compare_to_writes_the_comparison(tmp_path, capsys, monkeypatch):
     assert "| K=0 | 2 / 2 | 0.0 ± 0.0 | 0.0 ± 0.0 | +0.0 ± 0.0 | yes |" in capsys.readouterr().out
     recorded = json.load(open(os.path.join(after, "comparison.json")))
     assert recorded["before"] == before and set(recorded["approaches"]) == set(config.approaches)
-    assert "after - before" in open(os.path.join(after, "comparison.md")).read()
+    text = open(os.path.join(after, "comparison.md")).read()
+    assert "after - before" in text
+    # META's schedules and the meta-training of both, side by side.
+    assert "| mean K, before | 0.0 |" in text and "| runs at K = 0, after | 100% |" in text
+    assert f"| 1-{config.meta_episodes} | 0.0 | 0.0 | 0.0 | 0.0 |" in text
+    assert recorded["meta_schedule"]["after"]["overall_mean"] == 0.0
+    assert recorded["meta_training_blocks"]["before"]["score"] == [0.0]
     assert "paired" not in recorded["approaches"]["K=0"]  # no config.json in `before`
     # The same evaluation seeds recorded in both: the runs are paired too.
     shutil.copy(os.path.join(after, "config.json"), os.path.join(before, "config.json"))
