@@ -206,9 +206,7 @@ def report(config, out):
     if not os.path.exists(eval_path):
         raise CheckpointError(f"no evaluation results in {out}: run --stage evaluate first")
     results = dict(checkpoint.load(eval_path)["results"])
-    train_records = None
-    if os.path.exists(os.path.join(out, TRAIN_CKPT)):
-        train_records = dict(checkpoint.load(os.path.join(out, TRAIN_CKPT))["records"])
+    train_records = _train_records(out)
     reporting.write_all(config, out, results, train_records)
     if config.compare_to:
         other_path = os.path.join(config.compare_to, EVAL_CKPT)
@@ -218,14 +216,10 @@ def report(config, out):
         rows = reporting.comparison(other, results, config.approaches, paired)
         text = reporting.comparison_markdown(rows, config.compare_to, out)
         # How META got there: its K schedules and the meta-training of each study.
-        other_train = os.path.join(config.compare_to, TRAIN_CKPT)
-        other_records = (dict(checkpoint.load(other_train)["records"])
-                         if os.path.exists(other_train) else None)
+        other_records = _train_records(config.compare_to)
         schedules = {"before": reporting.schedule(other), "after": reporting.schedule(results)}
-        blocks = {"before": reporting.meta_training_blocks(other_records)
-                  if other_records else None,
-                  "after": reporting.meta_training_blocks(train_records)
-                  if train_records else None}
+        blocks = {side: reporting.meta_training_blocks(records) if records else None
+                  for side, records in (("before", other_records), ("after", train_records))}
         for part in (reporting.schedule_comparison_markdown(schedules["before"],
                                                             schedules["after"]),
                      reporting.meta_training_comparison_markdown(blocks["before"],
@@ -237,6 +231,12 @@ def report(config, out):
             {"before": config.compare_to, "after": out, "approaches": rows,
              "meta_schedule": schedules, "meta_training_blocks": blocks}, indent=2))
         print(text, end="")
+
+
+def _train_records(out: str) -> dict | None:
+    """The meta-training records in ``out``'s train checkpoint; None without one."""
+    path = os.path.join(out, TRAIN_CKPT)
+    return dict(checkpoint.load(path)["records"]) if os.path.exists(path) else None
 
 
 def _load_record(out: str, required: bool = False) -> dict:

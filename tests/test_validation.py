@@ -269,7 +269,7 @@ def _finish(out, config):
     """Write train and evaluate checkpoints of a finished study (tiny fake arrays: every
     K is 0)."""
     b = config.meta.batch_size
-    decisions = config.dyna.total_steps // config.dyna.phase_steps
+    decisions = config.dyna.num_phases
     checkpoint.save(os.path.join(out, study.TRAIN_CKPT),
                     {"meta": {}, "next_batch": config.meta_episodes // b,
                      "records": {"score": np.zeros(config.meta_episodes),
