@@ -105,7 +105,7 @@ def load_train(config, out, trainer):
     """``(meta_state, next_batch, records)`` from the training checkpoint (or fresh)."""
     meta = trainer.init(jax.random.PRNGKey(config.seed))
     path = os.path.join(out, TRAIN_CKPT)
-    if not os.path.exists(path):
+    if not checkpoint.exists(path):
         return meta, 0, {}
     saved = checkpoint.load(path)
     try:
@@ -157,7 +157,7 @@ def evaluate(config, out):
     our envs)."""
     _, params, dyna, trainer, mesh, play = _setup(config, "test", config.eval_batch_size)
     path = os.path.join(out, EVAL_CKPT)
-    done = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+    done = dict(checkpoint.load(path)["results"]) if checkpoint.exists(path) else {}
     b = config.eval_batch_size
     num_batches = config.eval_runs // b
     total = len(config.approaches) * config.eval_runs
@@ -203,20 +203,29 @@ def report(config, out):
     from experiments import report as reporting
 
     eval_path = os.path.join(out, EVAL_CKPT)
-    if not os.path.exists(eval_path):
+    if not checkpoint.exists(eval_path):
         raise CheckpointError(f"no evaluation results in {out}: run --stage evaluate first")
-    results = dict(checkpoint.load(eval_path)["results"])
-    train_records = _train_records(out)
+    # A fallback to a previous checkpoint (a batch short) is not reported from: the
+    # report would overwrite the full one.
+    fell_back = []
+    results = dict(checkpoint.load(eval_path, warn=fell_back.append)["results"])
+    train_records = _train_records(out, warn=fell_back.append)
+    if config.compare_to:  # another study's directory: read only
+        other_path = os.path.join(config.compare_to, EVAL_CKPT)
+        other = dict(checkpoint.load(other_path, readonly=True,
+                                     warn=fell_back.append)["results"])
+        other_records = _train_records(config.compare_to, readonly=True,
+                                       warn=fell_back.append)
+    if fell_back:
+        raise CheckpointError(f"{fell_back[0]}; the report needs the batch it lost: rerun "
+                              "the study's command (it redoes that batch) first")
     reporting.write_all(config, out, results, train_records)
     if config.compare_to:
-        other_path = os.path.join(config.compare_to, EVAL_CKPT)
-        other = dict(checkpoint.load(other_path)["results"])
         paired = evaluation_seeds_match(_load_record(config.compare_to).get("study", {}),
                                         _load_record(out).get("study", {}))
         rows = reporting.comparison(other, results, config.approaches, paired)
         text = reporting.comparison_markdown(rows, config.compare_to, out)
         # How META got there: its K schedules and the meta-training of each study.
-        other_records = _train_records(config.compare_to)
         schedules = {"before": reporting.schedule(other), "after": reporting.schedule(results)}
         blocks = {side: reporting.meta_training_blocks(records) if records else None
                   for side, records in (("before", other_records), ("after", train_records))}
@@ -233,10 +242,11 @@ def report(config, out):
         print(text, end="")
 
 
-def _train_records(out: str) -> dict | None:
-    """The meta-training records in ``out``'s train checkpoint; None without one."""
+def _train_records(out: str, **load) -> dict | None:
+    """The meta-training records in ``out``'s train checkpoint; None without one.
+    ``load``: keyword arguments of `checkpoint.load` (``readonly``, ``warn``)."""
     path = os.path.join(out, TRAIN_CKPT)
-    return dict(checkpoint.load(path)["records"]) if os.path.exists(path) else None
+    return dict(checkpoint.load(path, **load)["records"]) if checkpoint.exists(path) else None
 
 
 def _load_record(out: str, required: bool = False) -> dict:
@@ -265,18 +275,22 @@ def status(out: str, per: int = 100) -> str:
 
     Uses the study's recorded options (not the command's): meta-training batches done,
     mean meta-episode score and K per ``per`` meta-episodes, runs scored per approach with
-    their mean ± SE, and whether the report is written.
+    their mean ± SE, and whether the report is written. A bad latest checkpoint is read
+    from its previous one, and a ``fallback:`` line says which fallback a resume would
+    make (nothing is renamed here: `checkpoint.load` with ``readonly``).
     """
     from experiments.report import mean_se
 
     record = _load_record(out, required=True)
     study = record["study"]
+    fallbacks = []  # checkpoints a resume would replace by their previous one
     lines = [f"{out}: {study['env']} study ({study['preset']} preset), started "
              f"{record.get('created', '?')} at commit {record.get('git_commit') or 'unknown'}"]
     if "META" in study["approaches"]:
         batch = study["meta"]["batch_size"]
         path = os.path.join(out, TRAIN_CKPT)
-        saved = checkpoint.load(path) if os.path.exists(path) else {"next_batch": 0}
+        saved = (checkpoint.load(path, readonly=True, warn=fallbacks.append)
+                 if checkpoint.exists(path) else {"next_batch": 0})
         done = int(saved["next_batch"])
         lines.append(f"train: {done}/{study['meta_episodes'] // batch} meta-batches "
                      f"({done * batch} of {study['meta_episodes']} meta-episodes)")
@@ -292,7 +306,8 @@ def status(out: str, per: int = 100) -> str:
             lines.append(f"  mean K per {per} meta-episodes{tail}: "
                          + ", ".join(f"{k[i:i + per].mean():.1f}" for i in starts))
     path = os.path.join(out, EVAL_CKPT)
-    results = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+    results = (dict(checkpoint.load(path, readonly=True, warn=fallbacks.append)["results"])
+               if checkpoint.exists(path) else {})
     for approach in study["approaches"]:
         score = np.asarray(dict(results.get(approach, {})).get("score", []), np.float64)
         line = f"evaluate {approach}: {len(score)}/{study['eval_runs']} runs"
@@ -301,4 +316,5 @@ def status(out: str, per: int = 100) -> str:
         lines.append(line)
     written = os.path.exists(os.path.join(out, "results.md"))
     lines.append("report: " + ("results.md written" if written else "not written yet"))
+    lines += [f"fallback: {line}" for line in fallbacks]
     return "\n".join(lines)

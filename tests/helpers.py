@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import json
 import os
 import subprocess
@@ -75,3 +76,45 @@ def check_outputs(out, env_name, paper=True):
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     for ckpt in ["train/checkpoint.msgpack", "evaluate/checkpoint.msgpack"]:
         checkpoint.load(os.path.join(out, ckpt))
+
+
+def flip_byte(path, where=0.5):
+    """Flip every bit of the byte at fraction ``where`` of the file (a damaged copy)."""
+    with open(path, "r+b") as f:
+        data = bytearray(f.read())
+        data[int(len(data) * where)] ^= 0xFF
+        f.seek(0)
+        f.write(data)
+
+
+def truncate(path):
+    """Cut the file to half its length (an interrupted copy)."""
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) // 2)
+
+
+def snapshot(directory):
+    """``{relative path: bytes}`` of every file under ``directory``."""
+    out = {}
+    for root, _, names in os.walk(directory):
+        for name in names:
+            path = os.path.join(root, name)
+            with open(path, "rb") as f:
+                out[os.path.relpath(path, directory)] = f.read()
+    return out
+
+
+def no_space_for(monkeypatch, name):
+    """Make every atomic write of a file whose path ends in ``name`` (e.g.
+    ``figures/meta_training.png``) fail with ENOSPC at its fsync: the disk is full when
+    that file is written (`experiments.checkpoint.atomic_write_bytes`)."""
+    real = os.fsync
+
+    def fsync(fd):
+        path = os.readlink(f"/proc/self/fd/{fd}")
+        if path.rsplit(".tmp-", 1)[0].endswith(os.sep + name):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,7 +14,8 @@ import time
 import pytest
 
 from experiments import checkpoint
-from helpers import REPO, check_outputs, cli
+from helpers import (REPO, check_outputs, cli, flip_byte, no_space_for, snapshot,
+                     truncate)
 
 # Two RK4 sub-steps instead of the presets' eight: the study's programs are compiled, not
 # run, for most of these tests, and each sub-step is unrolled into every env step of
@@ -63,21 +65,78 @@ def test_resume_after_sigkill_is_exact(run_env, smoke_acrobot, tmp_path):
         assert a.read() == b.read()
 
 
-def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_acrobot, tmp_path):
+@pytest.mark.parametrize("with_prev", [False, True])
+def test_corrupted_checkpoint_is_reported_not_overwritten(run_env, smoke_acrobot, tmp_path,
+                                                          with_prev):
+    """The latest train checkpoint truncated and no previous one, or the previous one
+    damaged too: exit 3, one line naming both, nothing on disk changed."""
     out = str(tmp_path / "corrupt")
     os.makedirs(os.path.join(out, "train"))
-    for name in ["config.json", "train/checkpoint.msgpack"]:
-        with open(os.path.join(smoke_acrobot, name), "rb") as f:
-            data = f.read()
-        if name.endswith("msgpack"):
-            data = data[: len(data) // 2]  # truncated
-        with open(os.path.join(out, name), "wb") as f:
-            f.write(data)
-    before = open(os.path.join(out, "train/checkpoint.msgpack"), "rb").read()
+    names = ["config.json", "train/checkpoint.msgpack"] + (
+        ["train/checkpoint.msgpack.prev"] if with_prev else [])
+    for name in names:
+        shutil.copy(os.path.join(smoke_acrobot, name), os.path.join(out, name))
+    truncate(os.path.join(out, "train/checkpoint.msgpack"))
+    if with_prev:
+        flip_byte(os.path.join(out, "train/checkpoint.msgpack.prev"))
+    before = snapshot(out)
     result = cli([*SMOKE, "--out", out], run_env, timeout=300)
     assert result.returncode == 3
-    assert "truncated or corrupted" in result.stderr
-    assert open(os.path.join(out, "train/checkpoint.msgpack"), "rb").read() == before
+    assert result.stderr.count("\n") == 1 and "truncated or corrupted" in result.stderr
+    prev = os.path.join(out, "train", "checkpoint.msgpack.prev")
+    assert (f"and there is no {prev}" in result.stderr) != with_prev
+    assert (f"and {prev} is truncated or corrupted" in result.stderr) == with_prev
+    assert snapshot(out) == before
+
+
+# Every output of a study that is a function of its checkpoints (config.json as well:
+# the same code and machine add nothing to it).
+RESULTS = ["config.json", "train/checkpoint.msgpack", "train/checkpoint.msgpack.prev",
+           "evaluate/checkpoint.msgpack", "evaluate/checkpoint.msgpack.prev",
+           "results.json", "results.md", "runs.csv", "phases.csv"]
+
+
+@pytest.mark.parametrize("train_damage, eval_damage",
+                         [(flip_byte, truncate), (truncate, flip_byte)],
+                         ids=["flipped-train-truncated-eval", "truncated-train-flipped-eval"])
+def test_damaged_latest_checkpoints_fall_back_one_batch(run_env, smoke_acrobot, tmp_path,
+                                                        train_damage, eval_damage):
+    """The finished smoke study with the latest checkpoint of both stages damaged:
+    ``--stage status`` says which fallback a resume would make and changes nothing; the
+    study's command falls back to each ``.prev`` (one warning line each), keeps the bad
+    files as ``.corrupt-<UTC time>``, redoes the last meta-batch and META's evaluation
+    batch, and ends with the uninterrupted study's results, bit for bit."""
+    out = str(tmp_path / "damaged")
+    shutil.copytree(smoke_acrobot, out)
+    paths = {stage: os.path.join(out, stage, "checkpoint.msgpack")
+             for stage in ("train", "evaluate")}
+    train_damage(paths["train"])
+    eval_damage(paths["evaluate"])
+    damaged = snapshot(out)
+    status = cli(["--out", out, "--stage", "status"], run_env, timeout=120)
+    assert status.returncode == 0, status.stderr
+    assert snapshot(out) == damaged  # read-only
+    for stage, where in (("train", "batch 1 done, batch 2 to redo"),
+                         ("evaluate", "12 runs done: DEC 2, INC 2, INC-DEC 2, K=0 2, K=16 2, K=32 2")):
+        assert (f"fallback: {paths[stage]} is truncated or corrupted (checksum mismatch): a "
+                f"resume would fall back to {paths[stage]}.prev ({where})") in status.stdout
+    assert "train: 1/2 meta-batches" in status.stdout
+    assert "evaluate META: 0/2 runs" in status.stdout
+    result = cli([*SMOKE, "--out", out], run_env, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    warnings = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 2, result.stderr
+    for line, (stage, path) in zip(warnings, paths.items()):
+        (corrupt,) = [n for n in os.listdir(os.path.dirname(path)) if ".corrupt-" in n]
+        corrupt = os.path.join(os.path.dirname(path), corrupt)
+        assert line.startswith(f"warning: {path} is truncated or corrupted (checksum "
+                               f"mismatch) (kept as {corrupt}; resuming from {path}.prev: ")
+        assert open(corrupt, "rb").read() == damaged[os.path.relpath(path, out)]
+    assert "meta-batch 2/2" in result.stdout + result.stderr
+    assert "meta-batch 1/2" not in result.stdout + result.stderr  # one batch redone
+    for name in RESULTS:
+        with open(os.path.join(smoke_acrobot, name), "rb") as f:
+            assert snapshot(out)[name] == f.read(), name
 
 
 @pytest.mark.parametrize(
@@ -142,3 +201,39 @@ def test_help_lists_options(run_env):
     lines = result.stdout.splitlines()
     for words in ["scored on paper-test), or gymnax:<id>", "one on D's validation rows"]:
         assert any(words in line for line in lines), words
+
+
+def test_no_space_while_reporting_exit_3_then_report_alone_finishes(smoke_acrobot, tmp_path,
+                                                                   monkeypatch, capsys):
+    """ENOSPC on the report's files (results, a figure, the comparison): exit 3 and one
+    line naming the file, no temporary file left; then ``--stage report`` alone (space
+    back) writes every file, the study's own as the uninterrupted study wrote them.
+    In-process: the report compiles nothing."""
+    from experiments import run
+
+    out = str(tmp_path / "full")
+    shutil.copytree(smoke_acrobot, out)
+    for name in ("results.json", "results.md", "runs.csv", "phases.csv"):
+        os.unlink(os.path.join(out, name))
+    shutil.rmtree(os.path.join(out, "figures"))
+    args = [*SMOKE, "--out", out, "--stage", "report", "--compare-to", smoke_acrobot]
+    for name in ("results.json", "figures/meta_training.png", "results.md",
+                 "comparison.md", "comparison.json"):
+        with monkeypatch.context() as patch:
+            no_space_for(patch, name)
+            assert run.main(args) == 3, name
+        err = capsys.readouterr().err
+        path = os.path.join(out, name)
+        assert err.count("\n") == 1 and err.startswith(f"error: cannot write {path} ("), err
+        assert "No space left on device" in err
+        assert not [f for f in snapshot(out) if ".tmp-" in f]
+    assert run.main(args) == 0
+    assert capsys.readouterr().err == ""
+    written = snapshot(out)
+    for name in ("results.json", "results.md", "runs.csv", "phases.csv"):
+        with open(os.path.join(smoke_acrobot, name), "rb") as f:
+            assert written[name] == f.read(), name
+    assert {f for f in written if f.startswith("figures")} == {
+        f for f in snapshot(smoke_acrobot) if f.startswith("figures")}
+    assert "after - before" in written["comparison.md"].decode()
+    assert json.loads(written["comparison.json"])["before"] == smoke_acrobot

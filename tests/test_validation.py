@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from experiments import ablation, checkpoint, fingerprint, run, study
-from helpers import REPO
+from helpers import REPO, no_space_for
 from rlmeta import dyna as dyna_module
 from rlmeta.dyna import PAPER_TOTAL_STEPS, DynaConfig
 from experiments.lock import LOCK_NAME, LockedError, StudyLock
@@ -408,22 +408,30 @@ def test_atomic_write_no_space_keeps_previous_and_cleans_up(tmp_path, monkeypatc
     assert os.listdir(tmp_path) == ["ckpt"]  # no .tmp-* left
 
 
-def test_no_space_during_a_stage_exit_3(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("full", ["checkpoint.msgpack.prev", "checkpoint.msgpack"])
+def test_no_space_during_a_stage_exit_3(tmp_path, capsys, monkeypatch, full):
+    """The disk full while a checkpoint keeps its previous generation (``.prev``) or
+    writes the new one: exit 3, one line naming that file; both files good, the latest
+    still the last finished batch (the report stage's files: tests/test_cli.py)."""
     out = tmp_path / "out"
     path = os.path.join(out, study.TRAIN_CKPT)
 
-    def train(config, out):  # one checkpoint written, then the disk is full
+    def train(config, out):  # two checkpoints written, then the disk is full
         checkpoint.save(path, {"next_batch": 1})
-        _no_space(monkeypatch)
         checkpoint.save(path, {"next_batch": 2})
+        no_space_for(monkeypatch, os.path.join("train", full))
+        checkpoint.save(path, {"next_batch": 3})
 
     monkeypatch.setattr(study, "train", train)
     assert run.main([*SMOKE, "--out", str(out)]) == 3
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith(f"error: cannot write {path} (")
+    failed = os.path.join(out, "train", full)
+    assert err.count("\n") == 1 and err.startswith(f"error: cannot write {failed} (")
     assert "No space left on device" in err and "unchanged" in err
-    assert int(checkpoint.load(path)["next_batch"]) == 1
-    assert sorted(os.listdir(os.path.dirname(path))) == ["checkpoint.msgpack"]
+    assert int(checkpoint.load(path)["next_batch"]) == 2
+    assert int(checkpoint.load(path + ".prev")["next_batch"]) == (1 if ".prev" in full else 2)
+    assert sorted(os.listdir(os.path.dirname(path))) == ["checkpoint.msgpack",
+                                                        "checkpoint.msgpack.prev"]
     assert not os.path.exists(os.path.join(out, LOCK_NAME))  # released
 
 

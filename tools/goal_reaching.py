@@ -70,23 +70,26 @@ def summarise(records: dict) -> dict:
 
 
 def groups(directory: str) -> dict[str, tuple[str, dict]]:
-    """``{label: (env preset, records)}`` of a study or ablation directory."""
+    """``{label: (env preset, records)}`` of a study or ablation directory (read only: a
+    damaged checkpoint is read from its previous generation, with a warning)."""
     with open(os.path.join(directory, "config.json")) as f:
         record = json.load(f)
     out = {}
     if "ablation" in record:
-        results = dict(checkpoint.load(os.path.join(directory, "checkpoint.msgpack"))["results"])
+        results = dict(checkpoint.load(os.path.join(directory, "checkpoint.msgpack"),
+                                       readonly=True)["results"])
         for name in record["cells"]:
             if name in results:
                 out[name] = ("paper-train", dict(results[name]))
         return out
-    evaluation = dict(checkpoint.load(os.path.join(directory, "evaluate",
-                                                   "checkpoint.msgpack"))["results"])
+    evaluation = dict(checkpoint.load(os.path.join(directory, "evaluate", "checkpoint.msgpack"),
+                                      readonly=True)["results"])
     for name, records in evaluation.items():
         out[name] = ("paper-test", dict(records))
     train = os.path.join(directory, "train", "checkpoint.msgpack")
-    if os.path.exists(train):
-        out["meta-training"] = ("paper-train", dict(checkpoint.load(train)["records"]))
+    if checkpoint.exists(train):
+        out["meta-training"] = ("paper-train",
+                                dict(checkpoint.load(train, readonly=True)["records"]))
     return out
 
 
