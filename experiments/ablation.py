@@ -33,22 +33,12 @@ from rlmeta.parallel import host_device_flag
 
 host_device_flag()
 
+from experiments.ablation_design import BASELINE, RULE, cells  # noqa: E402
 from rlmeta import config_checks as cc  # noqa: E402
 from rlmeta.dyna import MODEL_VARIANTS, DynaConfig  # noqa: E402
 
 # The variant names, from rlmeta.dyna's table (one list for the CLI and the library).
 Variant = Literal[tuple(MODEL_VARIANTS)]
-# Known termination is an upper bound (a deviation from the paper), never a default.
-NOT_CANDIDATES = ("known-termination",)
-BASELINE = "as-is"
-
-RULE = (
-    "Selection rule (fixed before any run): for each variant other than known-termination, "
-    "its criterion on an env is the paired mean over seeds of (K=16 - K=0) + (K=32 - K=0). "
-    "Take the variant with the largest mean criterion over both envs, but only if it beats "
-    "as-is on that criterion by more than 2 SE (paired over seeds) on at least one env; "
-    "otherwise keep as-is. The result becomes the default of DynaConfig.paper."
-)
 ABLATION_SEED = 2_000_029  # a root no study uses (studies: seed 0 and 0 + 1_000_003)
 
 
@@ -98,15 +88,6 @@ class AblationConfig:
             cc.check_count("rollout-lengths", k, 0, self.dyna.max_rollout_length)
 
 
-def cells(config: AblationConfig) -> list[tuple[str, str, int]]:
-    """``(name, variant, K)`` of every cell in run order: K = 0 once, then each variant's
-    K > 0 cells."""
-    out = [("K=0", BASELINE, 0)]
-    for variant in config.variants:
-        out += [(f"{variant} K={k}", variant, k) for k in config.rollout_lengths[1:]]
-    return out
-
-
 def output_dir(config: AblationConfig) -> str:
     """``--out``, or ``runs/ablation-<env>`` (``-<preset>`` unless paper)."""
     suffix = "" if config.preset == "paper" else f"-{config.preset}"
@@ -126,18 +107,20 @@ CKPT = "checkpoint.msgpack"
 
 def parse(argv) -> AblationConfig:
     """argv -> AblationConfig (ValueError / SystemExit on bad input)."""
-    from experiments.run import ENVS, PRESETS, _cli, _prescan, _qualify, _Rejected, preset_config
+    from experiments.cli_parsing import Rejected, cli, prescan, qualify
+    from experiments.presets import preset_config
+    from experiments.study_config import ENVS, PRESETS
 
-    env = _prescan(argv, "env", ENVS, "acrobot")
-    preset = _prescan(argv, "preset", PRESETS, "paper")
+    env = prescan(argv, "env", ENVS, "acrobot")
+    preset = prescan(argv, "preset", PRESETS, "paper")
     # Every variant is applied to the paper's literal model (as-is), whatever the paper
     # preset's default variant is (rlmeta.dyna.PAPER_MODEL_VARIANT).
     base = preset_config(env, "paper-literal" if preset == "paper" else preset)
     default = AblationConfig(env=env, preset=preset, dyna=base.dyna)
     try:
-        return _cli(argv, default, __doc__)
-    except _Rejected as e:
-        raise ValueError(_qualify(str(e), argv)) from None
+        return cli(argv, default, __doc__)
+    except Rejected as e:
+        raise ValueError(qualify(str(e), argv)) from None
 
 
 def prepare(config: AblationConfig, out: str) -> None:
@@ -145,7 +128,9 @@ def prepare(config: AblationConfig, out: str) -> None:
     check that the one there is this one and that its code is this code while cells are
     left (ValueError, one line)."""
     from experiments import checkpoint, fingerprint
-    from experiments.run import _git_commit, _utc_now, check_output_path, identity_differences
+    from experiments.output import check_output_path
+    from experiments.resume import git_commit, utc_now
+    from experiments.study_config import identity_differences
 
     check_output_path(out)
     path = os.path.join(out, "config.json")
@@ -170,8 +155,8 @@ def prepare(config: AblationConfig, out: str) -> None:
     record = {"ablation": identity(config), "rule": RULE, "cells": [c[0] for c in cells(config)],
               "variants": {v: MODEL_VARIANTS[v] for v in config.variants},
               "env_preset": "paper-train", "versions": {"jax": jax.__version__},
-              "git_commit": _git_commit(), "code_fingerprint": now,
-              "created": _utc_now()}
+              "git_commit": git_commit(), "code_fingerprint": now,
+              "created": utc_now()}
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
 
 
@@ -244,8 +229,9 @@ def run_cells(config: AblationConfig, out: str) -> None:
 def main(argv=None) -> int:
     """The CLI: parse, lock and record the output directory, run the cells, report."""
     from experiments.checkpoint import CheckpointError
+    from experiments.cli_parsing import error_text
     from experiments.lock import StudyLock
-    from experiments.run import _error_text, check_output_path
+    from experiments.output import check_output_path
     from experiments.study import DivergedError
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -255,7 +241,7 @@ def main(argv=None) -> int:
         check_output_path(out)
         lock = StudyLock(out).acquire()
     except ValueError as e:
-        print(f"error: {_error_text(e)}", file=sys.stderr)
+        print(f"error: {error_text(e)}", file=sys.stderr)
         return 2
     try:
         prepare(config, out)
@@ -270,10 +256,10 @@ def main(argv=None) -> int:
                                       "run --stage run first")
             print(ablation_report.write_all(config, out, load_results(out)), end="")
     except ValueError as e:
-        print(f"error: {_error_text(e)}", file=sys.stderr)
+        print(f"error: {error_text(e)}", file=sys.stderr)
         return 2
     except (CheckpointError, DivergedError, OSError) as e:
-        print(f"error: {_error_text(e)}", file=sys.stderr)
+        print(f"error: {error_text(e)}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
         print("\ninterrupted: every finished batch is saved; rerun the same command to resume",

@@ -3,9 +3,10 @@
 A pure function of the checkpoint (like `experiments.report`, it is left out of the code
 fingerprint, so it may be re-run under newer code). Writes ``ablation.md``,
 ``ablation.json``, ``runs.csv``, ``phases.csv`` and ``figures/`` into the ablation's
-directory. The rule (`experiments.ablation.RULE`) needs both envs: it is applied when the
-other env's finished ablation sits beside this one (``ablation-<other env>[-<preset>]``);
-rerun ``--stage report`` of the first env once the second is done.
+directory. The rule (`experiments.ablation_design.RULE`) needs both envs: it is applied
+when the other env's finished ablation sits beside this one
+(``ablation-<other env>[-<preset>]``); rerun ``--stage report`` of the first env once the
+second is done.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import os
 
 import numpy as np
 
+from experiments.ablation_design import BASELINE, NOT_CANDIDATES, RULE, cells
 from experiments.checkpoint import atomic_write_text
 from experiments.report import (FAILED_AT_OR_BELOW, HORIZONS, _nanmean, _save, bootstrap_ci,
                                 diagnostics_figure, has_diagnostics, kstep_errors, mean_se)
@@ -45,8 +47,6 @@ def analysis(config, results: dict) -> dict:
     """Per cell: n, mean ± SE, failed fraction, last curve point. Per variant and K > 0:
     paired differences against as is (same K) and against K = 0. Per variant: the rule's
     criterion (K=16 - K=0) + (K=32 - K=0) per seed, and its paired difference to as is's."""
-    from experiments.ablation import BASELINE, cells
-
     env = config.env
     per_cell = {}
     for name, variant, k in cells(config):
@@ -82,8 +82,6 @@ def analysis(config, results: dict) -> dict:
 def diagnostics_table(config, results: dict) -> dict:
     """Per cell with diagnostics, means over runs at the last phase (and the planning's
     over all decisions): terminal metrics, errors, off-space, how rollouts ended."""
-    from experiments.ablation import cells
-
     table = {}
     for name, _, k in cells(config):
         r = results[name]
@@ -113,8 +111,6 @@ def diagnostics_table(config, results: dict) -> dict:
 def decide(criteria: dict) -> dict:
     """Apply the rule to ``{env: analysis["variants"]}`` of both envs: the chosen variant
     and why. Known termination is never a candidate."""
-    from experiments.ablation import BASELINE, NOT_CANDIDATES
-
     envs = sorted(criteria)
     candidates = [v for v in criteria[envs[0]] if v != BASELINE and v not in NOT_CANDIDATES
                   and all(v in criteria[e] for e in envs)]
@@ -145,8 +141,6 @@ def _fmt(r: dict) -> str:
 
 def markdown(config, stats: dict, decision: dict | None, other: str) -> str:
     """The report's text."""
-    from experiments.ablation import RULE
-
     d = config.dyna
     lines = [f"# Model-fidelity ablation: {config.env}", "",
              f"Fixed K at every decision on `paper-train`, {d.total_steps} real steps, "

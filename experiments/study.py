@@ -44,7 +44,7 @@ _BUILT: dict = {}
 def _setup(config, split, batch_size):
     """``(env, params, dyna, trainer, mesh, play)`` of ``split``; ``play`` is the jitted
     `trainer.play`, shared by every call with the same static setup."""
-    from experiments.run import study_env
+    from experiments.study_config import study_env
 
     env, params = study_env(config, split)
     key = (id(env), config.dyna, config.meta, int(params.max_steps_in_episode), batch_size)

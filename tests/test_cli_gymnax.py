@@ -86,14 +86,14 @@ def test_refused_before_anything_is_written(tmp_path, capsys, args, message):
 
 
 def test_gymnax_presets_scale_with_the_step_limit():
-    from experiments import run
+    from experiments import output, run
 
     small = run.parse(["--env", "gymnax:MountainCar-v0"])  # small is a gymnax env's default
     assert small.preset == "small"
     assert (small.dyna.phase_steps, small.dyna.total_steps) == (1600, 16_000)
     cartpole = run.parse(["--env", "gymnax:CartPole-v1", "--preset", "smoke"])
     assert (cartpole.dyna.phase_steps, cartpole.dyna.total_steps) == (500, 1500)
-    assert run.output_dir(cartpole) == os.path.join("runs", "gymnax-CartPole-v1-smoke")
+    assert output.output_dir(cartpole) == os.path.join("runs", "gymnax-CartPole-v1-smoke")
     # Acrobot-v1 declares its (cos, sin) pairs: projection is accepted.
     config = run.parse(["--env", "gymnax:Acrobot-v1", "--dyna.project-observations"])
     assert config.dyna.project_observations
@@ -101,11 +101,12 @@ def test_gymnax_presets_scale_with_the_step_limit():
 
 def test_overrides_reach_both_splits_of_our_envs():
     from experiments import run
+    from experiments.study_config import study_env
 
     config = run.parse(["--env", "acrobot", "--preset", "smoke",
                         "--train-env-params", "gravity=10.5", "--test-env-params",
                         "link_mass_2=0.9"])
-    _, train = run.study_env(config, "train")
-    _, test = run.study_env(config, "test")
+    _, train = study_env(config, "train")
+    _, test = study_env(config, "test")
     assert float(train.gravity) == 10.5 and float(train.link_mass_2) == 1.0
     assert float(test.gravity) == 12.0 and float(test.link_mass_2) == 0.9  # paper-test + it

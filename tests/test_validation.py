@@ -20,7 +20,8 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import ablation, checkpoint, fingerprint, run, study
+from experiments import (ablation, checkpoint, fingerprint, output, presets, resume, run,
+                         study, study_config)
 from helpers import REPO, no_space_for
 from rlmeta import dyna as dyna_module
 from rlmeta.dyna import PAPER_TOTAL_STEPS, DynaConfig
@@ -83,7 +84,7 @@ def _generic_bad(value):
 
 # Bad values a generic one does not reach (upper bounds, zero where zero is invalid).
 SPECIFIC_BAD = {
-    "seed": [run.MAX_SEED + 1, 2**32],
+    "seed": [study_config.MAX_SEED + 1, 2**32],
     "meta_episodes": [0, 3], "eval_runs": [0, 3], "eval_batch_size": [0, 4],
     "num_processes": [0, 2], "process_id": [1],
     "dyna.total_steps": [0, 601], "dyna.phase_steps": [0, 7, 1200],
@@ -106,7 +107,7 @@ SPECIFIC_BAD = {
 
 
 def test_every_numeric_field_rejects_bad_values():
-    base = run.preset_config("mountaincar", "smoke")
+    base = presets.preset_config("mountaincar", "smoke")
     fields = dict(_numeric_fields(base))
     # The walk sees every field: numbers, or a known non-numeric kind.
     others = {p for p in _leaf_fields(base) if p not in fields}
@@ -149,19 +150,19 @@ def test_messages_name_field_range_and_value():
         MetaConfig(batch_size=2.5)
     DQNConfig(learning_rate=0.0)  # a frozen network is a valid DQN (tests use one) ...
     with pytest.raises(ValueError, match="dyna.dqn.learning_rate must be finite and > 0"):
-        run.StudyConfig(dyna=run.DynaConfig(dqn=DQNConfig(learning_rate=0.0)))  # no study
+        study_config.StudyConfig(dyna=DynaConfig(dqn=DQNConfig(learning_rate=0.0)))  # no study
 
 
 def test_seed_bound_matches_the_evaluation_offset():
-    assert run.MAX_SEED + study.EVAL_SEED_OFFSET == 2**32 - 1
+    assert study_config.MAX_SEED + study.EVAL_SEED_OFFSET == 2**32 - 1
 
 
-@pytest.mark.parametrize("env", run.ENVS)
-@pytest.mark.parametrize("preset", run.PRESETS)
+@pytest.mark.parametrize("env", study_config.ENVS)
+@pytest.mark.parametrize("preset", study_config.PRESETS)
 def test_every_preset_validates(env, preset):
     config = run.parse(["--env", env, "--preset", preset])
-    assert config == run.preset_config(env, preset)
-    run.validate(config)
+    assert config == presets.preset_config(env, preset)
+    study_config.validate(config)
 
 
 def _recorded(name):
@@ -169,27 +170,27 @@ def _recorded(name):
         return json.load(f)
 
 
-@pytest.mark.parametrize("env", run.ENVS)
+@pytest.mark.parametrize("env", study_config.ENVS)
 def test_paper_presets_literal_model_and_model_variant(env, monkeypatch):
     literal = DynaConfig.paper(env, literal=True)
     assert literal == DynaConfig(total_steps=PAPER_TOTAL_STEPS[env])  # every option off
-    assert run.preset_config(env, "paper-literal").dyna == literal
-    assert run.preset_config(env, "paper").dyna == literal.with_model_variant(
+    assert presets.preset_config(env, "paper-literal").dyna == literal
+    assert presets.preset_config(env, "paper").dyna == literal.with_model_variant(
         dyna_module.PAPER_MODEL_VARIANT)
     # The committed literal studies resume under paper-literal (their record predates it).
-    assert run.identity_differences(_recorded(f"{env}-paper")["study"],
+    assert study_config.identity_differences(_recorded(f"{env}-paper")["study"],
                                     run.parse(["--env", env, "--preset", "paper-literal"])) == []
     # Once the rule picks a variant, the paper preset is that model, in its own directory;
     # the literal study, its ablation base and its directory stay as they are.
     monkeypatch.setattr(dyna_module, "PAPER_MODEL_VARIANT", "projection")
     config = run.parse(["--env", env])
     assert config.preset == "paper" and config.dyna.project_observations
-    assert run.output_dir(config) == os.path.join("runs", f"{env}-paper-projection")
-    assert run.identity_differences(_recorded(f"{env}-paper")["study"], config) == [
+    assert output.output_dir(config) == os.path.join("runs", f"{env}-paper-projection")
+    assert study_config.identity_differences(_recorded(f"{env}-paper")["study"], config) == [
         "dyna.project_observations"]
     literal_config = run.parse(["--env", env, "--preset", "paper-literal"])
     assert literal_config.dyna == literal
-    assert run.output_dir(literal_config) == os.path.join("runs", f"{env}-paper")
+    assert output.output_dir(literal_config) == os.path.join("runs", f"{env}-paper")
     assert ablation.parse(["--env", env]).dyna == literal
     assert DynaConfig.paper(env, project_observations=False) == literal  # overrides last
 
@@ -200,7 +201,7 @@ def test_paper_model_variant_is_the_committed_ablations_pick():
     from experiments import ablation_report
 
     criteria = {}
-    for env in run.ENVS:
+    for env in study_config.ENVS:
         config = ablation.parse(["--env", env])
         out = os.path.join(REPO, "runs", f"ablation-{env}")
         assert ablation.pending(config, out) == [], env
@@ -210,10 +211,10 @@ def test_paper_model_variant_is_the_committed_ablations_pick():
     assert decision["beats_as_is_on"]
 
 
-@pytest.mark.parametrize("env", run.ENVS)
+@pytest.mark.parametrize("env", study_config.ENVS)
 def test_committed_ablation_resumes_on_main(env):
     recorded = _recorded(f"ablation-{env}")["ablation"]
-    assert run.identity_differences(recorded, ablation.parse(["--env", env])) == []
+    assert study_config.identity_differences(recorded, ablation.parse(["--env", env])) == []
 
 
 def test_model_variants():
@@ -647,13 +648,13 @@ def test_legacy_config_without_fingerprint(tmp_path, capsys, monkeypatch, stages
     with open(os.path.join(out, "config.json"), "w") as f:
         json.dump(legacy, f)
     paper = ["--env", "acrobot", "--preset", "paper-literal", "--out", out, "--no-progress"]
-    monkeypatch.setattr(run, "_git_clean_at", lambda commit: False)
+    monkeypatch.setattr(resume, "_git_clean_at", lambda commit: False)
     assert run.main(paper) == 2  # same study (identity matches), other code: refused
     err = capsys.readouterr().err
     assert "predates code fingerprints" in err and legacy["git_commit"] in err
     assert run.main([*paper, "--stage", "report"]) == 0  # nothing to compute: fine
     assert "code_fingerprint" not in _record(out)
-    monkeypatch.setattr(run, "_git_clean_at", lambda commit: commit == legacy["git_commit"])
+    monkeypatch.setattr(resume, "_git_clean_at", lambda commit: commit == legacy["git_commit"])
     assert run.main(paper) == 0  # checked out at its commit: fingerprint recorded in place
     record = _record(out)
     assert record["code_fingerprint"] == fingerprint.code_fingerprint()
@@ -666,7 +667,7 @@ def test_legacy_unfinished_allowed_with_override(tmp_path, monkeypatch, stages):
     record = _record(out)
     del record["code_fingerprint"]
     checkpoint.atomic_write_text(os.path.join(out, "config.json"), json.dumps(record))
-    monkeypatch.setattr(run, "_git_clean_at", lambda commit: False)
+    monkeypatch.setattr(resume, "_git_clean_at", lambda commit: False)
     assert run.main([*SMOKE, "--out", out]) == 2
     assert run.main([*SMOKE, "--out", out, "--allow-code-change"]) == 0
     [change] = _record(out)["code_changes"]
@@ -674,32 +675,32 @@ def test_legacy_unfinished_allowed_with_override(tmp_path, monkeypatch, stages):
 
 
 def test_git_clean_at_unknown_commit():
-    assert not run._git_clean_at("0" * 40) and not run._git_clean_at(None)
+    assert not resume._git_clean_at("0" * 40) and not resume._git_clean_at(None)
 
 
 # ---------------------------------------------------------------- study identity
 
 
 def test_identity_absent_field_matches_its_default():
-    config = run.preset_config("mountaincar", "smoke")
-    recorded = run.identity(config)
-    assert run.identity_differences(recorded, config) == []
+    config = presets.preset_config("mountaincar", "smoke")
+    recorded = study_config.identity(config)
+    assert study_config.identity_differences(recorded, config) == []
     assert "allow_code_change" not in recorded
     # A field added after the study was recorded, at its default: the same study.
     del recorded["dyna"]["model"]["validation_chunk"]
     del recorded["meta"]["dqn"]["loss"]
-    assert run.identity_differences(recorded, config) == []
+    assert study_config.identity_differences(recorded, config) == []
     # ... not at its default: another study.
     changed = dataclasses.replace(config, dyna=dataclasses.replace(
         config.dyna, model=dataclasses.replace(config.dyna.model, validation_chunk=7)))
-    assert run.identity_differences(recorded, changed) == ["dyna.model.validation_chunk"]
+    assert study_config.identity_differences(recorded, changed) == ["dyna.model.validation_chunk"]
     # A whole nested config absent: matches only if it is the default instance.
     del recorded["dyna"]["model"]
-    assert run.identity_differences(recorded, config) == ["dyna.model"]  # max_epochs=2
-    recorded["dyna"]["model"] = run.identity(config)["dyna"]["model"]
+    assert study_config.identity_differences(recorded, config) == ["dyna.model"]  # max_epochs=2
+    recorded["dyna"]["model"] = study_config.identity(config)["dyna"]["model"]
     recorded["dyna"]["obsolete"] = 1
     recorded["seed"] = 3
-    assert run.identity_differences(recorded, config) == ["seed", "dyna.obsolete"]
+    assert study_config.identity_differences(recorded, config) == ["seed", "dyna.obsolete"]
 
 
 def test_prepare_output_accepts_a_recorded_study_without_a_new_field(tmp_path, capsys,
