@@ -332,16 +332,20 @@ def table_markdown(env: str, results: dict, approaches) -> str:
     return table + "| paper (n = 100) | " + " | ".join(paper) + " |\n"
 
 
-def _save(fig, out: str, name: str) -> str:
-    """Write ``fig`` atomically as ``out/figures/name`` (PNG) and close it."""
+def save_png(fig, path: str) -> str:
+    """Write ``fig`` atomically as a PNG at ``path`` (120 dpi, tight) and close it."""
     import matplotlib.pyplot as plt
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     plt.close(fig)
-    path = os.path.join(out, "figures", name)
     atomic_write_bytes(path, buf.getvalue())
     return path
+
+
+def _save(fig, out: str, name: str) -> str:
+    """Write ``fig`` atomically as ``out/figures/name`` (PNG) and close it."""
+    return save_png(fig, os.path.join(out, "figures", name))
 
 
 def figures(env: str, results: dict, train_records, out: str,

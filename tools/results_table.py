@@ -22,7 +22,9 @@ import sys
 ENV_NAMES = {"mountaincar": "MountainCar", "acrobot": "Acrobot"}
 
 
-def _load(directory: str) -> tuple[dict, dict]:
+def load_study(directory: str) -> tuple[dict, dict]:
+    """``(results, record)``: a reported study's ``results.json`` and ``config.json``
+    (ValueError naming the missing file if either is absent)."""
     paths = [os.path.join(directory, name) for name in ("results.json", "config.json")]
     for path in paths:
         if not os.path.exists(path):
@@ -64,7 +66,7 @@ def model_label(dyna: dict) -> str:
 
 def table(directories: list[str]) -> str:
     """The markdown table of the studies in ``directories`` (see the module docstring)."""
-    loaded = [_load(d) for d in directories]
+    loaded = [load_study(d) for d in directories]
     approaches: list[str] = []
     for results, _ in loaded:
         approaches += [a for a in results["summary"] if a not in approaches]
@@ -101,8 +103,14 @@ def main(argv=None) -> int:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("directories", nargs="+", help="reported study directories")
     args = ap.parse_args(argv)
+    return print_result(lambda: table(args.directories))
+
+
+def print_result(produce) -> int:
+    """Print what ``produce()`` returns: exit status 0, or 2 with the error on stderr when
+    a study directory cannot be read (the tools' command lines)."""
     try:
-        print(table(args.directories))
+        print(produce())
     except (ValueError, KeyError, json.JSONDecodeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
