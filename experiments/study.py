@@ -30,6 +30,10 @@ from rlmeta.meta import make_meta_trainer
 from rlmeta.parallel import batch_mesh, is_main_process, shard_runs, to_host
 
 EVAL_SEED_OFFSET = 1_000_003
+# Domain-randomised meta-training (meta.domain_randomisation): batch j's env params are
+# `rlmeta.envs.randomise(env, paper-train params, fold_in(PRNGKey(seed +
+# RANDOMISATION_SEED_OFFSET), j), B)`, a stream apart from the run keys.
+RANDOMISATION_SEED_OFFSET = 7_000_003
 TRAIN_CKPT = os.path.join("train", "checkpoint.msgpack")
 EVAL_CKPT = os.path.join("evaluate", "checkpoint.msgpack")
 
@@ -119,6 +123,12 @@ def train(config, out):
     """Meta-train for ``config.meta_episodes`` on the train env (paper-train for our envs),
     checkpointing every batch."""
     _, params, _, trainer, _, play = _setup(config, "train", config.meta.batch_size)
+    randomised = config.meta.domain_randomisation
+    if randomised:
+        from rlmeta.envs import randomise
+
+        play = _jitted_per_run_play(trainer)
+        params_root = jax.random.PRNGKey(config.seed + RANDOMISATION_SEED_OFFSET)
     b = config.meta.batch_size
     num_batches = config.meta_episodes // b
     meta, start, records = load_train(config, out, trainer)
@@ -132,11 +142,15 @@ def train(config, out):
             keys = jax.random.split(jax.random.fold_in(root, j), b)
             epsilon = float(config.meta.epsilon(int(meta.episodes)))
             t0 = time.time()
-            meta, episodes = to_host(play(meta, keys, params, epsilon, True))
+            run_params = (randomise(config.env, params, jax.random.fold_in(params_root, j), b)
+                          if randomised else params)
+            meta, episodes = to_host(play(meta, keys, run_params, epsilon, True))
             new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                    "actions": episodes.actions, "rewards": episodes.rewards,
                    "epsilon": np.full((b,), epsilon, np.float32),
-                   **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan.")}
+                   **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan."),
+                   **(_randomised_params(config.env, params, run_params) if randomised
+                      else {})}
             check_finite(new, f"meta-training batch {j + 1}")
             records = _append(records, new)
             _save(os.path.join(out, TRAIN_CKPT),
@@ -146,6 +160,26 @@ def train(config, out):
                         f"score {np.mean(episodes.score):.1f}, "
                         f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
                         f"{time.time() - t0:.0f}s")
+
+
+# id(trainer) -> (trainer, jitted play_per_run_params), like `_BUILT` for `play`.
+_PER_RUN_PLAY: dict = {}
+
+
+def _jitted_per_run_play(trainer):
+    """``jax.jit(trainer.play_per_run_params)``, compiled once per trainer."""
+    cached = _PER_RUN_PLAY.get(id(trainer))
+    if cached is None or cached[0] is not trainer:
+        cached = _PER_RUN_PLAY[id(trainer)] = (trainer, jax.jit(trainer.play_per_run_params))
+    return cached[1]
+
+
+def _randomised_params(env_name, base, batch) -> dict:
+    """``{"env_params.<field>": [B]}`` for each randomised field of a batch of params."""
+    from rlmeta.envs.randomisation import ranges
+
+    return {f"env_params.{name}": np.asarray(getattr(batch, name))
+            for name in ranges(env_name, base)}
 
 
 def _heuristic_runner(dyna, mesh):

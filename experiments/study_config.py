@@ -185,6 +185,14 @@ def check_env(config: StudyConfig) -> None:
     if config.dyna.known_termination and env.is_terminal_observation is None:
         raise ValueError(f"dyna.known_termination: {config.env} declares no goal test on "
                          "observations (only mountaincar and acrobot do)")
+    from rlmeta.envs.randomisation import has_distribution
+
+    if config.meta.domain_randomisation and not has_distribution(config.env):
+        raise ValueError(f"meta.domain_randomisation: {config.env} declares no "
+                         "randomisation distribution (only mountaincar and acrobot do)")
+    if config.meta.model_error_features and not config.dyna.diagnostics:
+        raise ValueError("meta.model_error_features needs the model diagnostics: drop "
+                         "--dyna.diagnostics False")
 
 
 def identity(config: StudyConfig) -> dict:

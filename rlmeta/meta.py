@@ -10,6 +10,13 @@ The metareasoner is a double DQN (the same kernel as the inner agent) acting on 
 of B meta-states at once. `make_meta_trainer` returns a pure function that plays one
 batch of B meta-episodes (B `vmap`ped inner runs with their own seeds) and learns from
 every decision's B transitions; the caller loops over batches and checkpoints between.
+
+Three options beyond the paper (issue 41; `MetaConfig`, all off by default, so the
+default trainer is the paper's): exploring starts (each training meta-episode begins at
+a random K on the UP ladder), per-run env params (`MetaTrainer.play_per_run_params`, for
+domain-randomised meta-training: `rlmeta.envs.randomise`), and a meta-state that also
+sees the model's error (`error_features`: the open-loop state error at the current K and
+at fixed horizons, and the terminal rule's recall, from the phase's diagnostics).
 """
 
 from __future__ import annotations
@@ -32,7 +39,12 @@ from rlmeta.parallel import shard_runs
 
 UP, DOWN, NOOP = 0, 1, 2
 NUM_META_ACTIONS = 3
-NUM_FEATURES = 5
+NUM_FEATURES = 5  # the paper's meta-state
+# The fixed horizons of the model-error features (a subset of rlmeta.diagnostics.HORIZONS).
+ERROR_FEATURE_HORIZONS = (1, 8, 32)
+NUM_ERROR_FEATURES = 2 + len(ERROR_FEATURE_HORIZONS)  # error at K, at each horizon, recall
+# Folded into a run's key to draw its exploring start (a stream no other draw uses).
+_EXPLORING_START_SALT = 0x5EED
 
 
 def apply_action(rollout_length, action, max_rollout_length: int):
@@ -57,6 +69,47 @@ def features(stats: PhaseStats, rollout_length, total_steps: int, episode_limit:
     ]).astype(jnp.float32)
 
 
+def error_features(stats: PhaseStats, rollout_length) -> jax.Array:
+    """What the model's diagnostics say of its error, as features ``[5]`` in [0, 1].
+
+    The open-loop standardised state error (`rlmeta.diagnostics`, on D's real sequences)
+    at the current K, interpolated linearly in log2 K between the diagnostics' horizons
+    (0 at K = 0: no rollouts, no rollout error), then at each of
+    `ERROR_FEATURE_HORIZONS`; each squashed as e / (1 + e), so that any error, however
+    large, maps into [0, 1) while small errors keep their scale (e for e << 1). Last, the
+    terminal rule's recall on D's validation rows. A value the diagnostics leave
+    undefined (NaN: no real sequence that long, or no terminal among the rows) becomes 0.
+    Needs the diagnostics on (`DynaConfig.diagnostics`).
+    """
+    from rlmeta.diagnostics import HORIZONS
+
+    errors = jnp.stack([getattr(stats, f"kstep_state_error_{h}") for h in HORIZONS])
+    errors = jnp.nan_to_num(errors.astype(jnp.float32), nan=0.0, posinf=1e6)
+    k = jnp.asarray(rollout_length, jnp.float32)
+    log_h = jnp.log2(jnp.asarray(HORIZONS, jnp.float32))
+    at_k = jnp.where(k > 0, jnp.interp(jnp.log2(jnp.maximum(k, 1.0)), log_h, errors), 0.0)
+    at_h = jnp.stack([errors[HORIZONS.index(h)] for h in ERROR_FEATURE_HORIZONS])
+    squash = lambda e: e / (1.0 + jnp.maximum(e, 0.0))
+    recall = jnp.nan_to_num(jnp.asarray(stats.terminal_recall, jnp.float32), nan=0.0)
+    return jnp.concatenate([squash(at_k)[None], squash(at_h), recall[None]])
+
+
+def up_ladder(max_rollout_length: int) -> tuple[int, ...]:
+    """The K reached from 0 by UP alone, to the cap: ``(0, 1, 2, 3, 5, 8, 12, 18, 27,
+    32)`` for a cap of 32. Exploring starts draw from it uniformly, i.e. uniformly over
+    the number of UPs, which is how the meta-actions measure K."""
+    ladder = [0]
+    while ladder[-1] < max_rollout_length:
+        ladder.append(int(apply_action(ladder[-1], UP, max_rollout_length)))
+    return tuple(ladder)
+
+
+def num_features(config: "MetaConfig") -> int:
+    """The meta-state's size under ``config``: the paper's 5, plus `NUM_ERROR_FEATURES`
+    with ``model_error_features``."""
+    return NUM_FEATURES + (NUM_ERROR_FEATURES if config.model_error_features else 0)
+
+
 def meta_return(rewards) -> jax.Array:
     """Undiscounted sum of one meta-episode's rewards ``[num_decisions]``."""
     return jnp.sum(rewards)
@@ -77,6 +130,16 @@ class MetaConfig:
       reward_scale: rewards are divided by the episode step limit times this (a positive
         rescaling, which leaves the optimal meta-policy unchanged).
       replay_capacity: meta-transitions kept (the default keeps all of 2000 episodes).
+      exploring_starts: each *training* meta-episode starts at a K drawn uniformly from
+        `up_ladder` (per run, from its run key) instead of 0, so that meta-training visits
+        the whole K range; frozen play (``learn_flag`` False: evaluation) starts at 0, as
+        in the paper. Off: the paper.
+      domain_randomisation: each training meta-episode's inner run draws its own env
+        params from its env's distribution (`rlmeta.envs.randomisation`); the trainer
+        itself only needs `MetaTrainer.play_per_run_params`: the study draws the params
+        (`experiments.study.train`). Off: the paper (one params object for all).
+      model_error_features: the meta-state is the paper's 5 features followed by
+        `error_features` (10 in all). Needs ``DynaConfig.diagnostics``. Off: the paper.
     """
 
     dqn: DQNConfig = DQNConfig(target_update_period=2**30)
@@ -89,6 +152,9 @@ class MetaConfig:
     batch_size: int = 10
     reward_scale: float = 1.0
     replay_capacity: int = 2000 * 15
+    exploring_starts: bool = False
+    domain_randomisation: bool = False
+    model_error_features: bool = False
 
     def __post_init__(self):
         # replay_capacity against the study's budget: experiments.run.validate.
@@ -101,6 +167,8 @@ class MetaConfig:
         cc.check_count("meta.batch_size", self.batch_size)
         cc.check_positive("meta.reward_scale", self.reward_scale)
         cc.check_count("meta.replay_capacity", self.replay_capacity)
+        for name in ("exploring_starts", "domain_randomisation", "model_error_features"):
+            cc.check_choice(f"meta.{name}", getattr(self, name), (False, True))
 
     def epsilon(self, episodes_done):
         """Exploration epsilon for a batch that starts after ``episodes_done`` episodes."""
@@ -136,8 +204,11 @@ class MetaTrainer(NamedTuple):
     init: Callable  # (key) -> MetaState
     # (meta_state, keys [B], env_params, epsilon, learn: bool, may be traced) -> (meta_state, MetaEpisodes)
     play: Callable
-    greedy_rollout_lengths: Callable  # (params, features [B, 5]) -> actions
+    greedy_rollout_lengths: Callable  # (params, features [B, F]) -> actions
     config: MetaConfig
+    # `play` with env_params a batch: a leading axis B on every leaf (run i trains on
+    # params i; `rlmeta.envs.randomise` or `rlmeta.envs.perturb` makes one).
+    play_per_run_params: Callable
 
 
 def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
@@ -147,7 +218,11 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
     With a ``mesh`` (`rlmeta.parallel.batch_mesh`) the B inner runs are split over its
     devices; the meta-DQN itself is small and runs replicated.
     """
-    dqn = make_dqn(config.dqn, NUM_FEATURES, NUM_META_ACTIONS)
+    if config.model_error_features and not dyna.config.diagnostics:
+        raise ValueError("meta.model_error_features needs the model diagnostics "
+                         "(dyna.diagnostics)")
+    size = num_features(config)
+    dqn = make_dqn(config.dqn, size, NUM_META_ACTIONS)
     inner = dyna.config
     num_decisions = inner.num_phases
     cap = inner.max_rollout_length
@@ -158,17 +233,33 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         k_agent, k_run = jax.random.split(key)
         return MetaState(
             agent=dqn.init(k_agent),
-            replay=replay.init(config.replay_capacity, NUM_FEATURES),
+            replay=replay.init(config.replay_capacity, size),
             episodes=jnp.zeros((), jnp.int32),
             key=k_run,
         )
 
-    feats = jax.vmap(lambda s, k: features(s, k, inner.total_steps, episode_limit, cap))
+    def meta_state(stats, k):
+        paper = features(stats, k, inner.total_steps, episode_limit, cap)
+        if not config.model_error_features:
+            return paper
+        return jnp.concatenate([paper, error_features(stats, k)])
+
+    feats = jax.vmap(meta_state)
     phase = shard_runs(dyna.phase, (0,), mesh)
     plan = shard_runs(dyna.plan, (0, 0), mesh)
     num_eval = inner.final_eval_episodes
     evaluate = shard_runs(lambda s, k: dyna.evaluate(s, k, num_eval), (0, 0), mesh)
-    init_runs = shard_runs(dyna.init, (0, None), mesh)
+    ladder = jnp.asarray(up_ladder(cap), jnp.int32)
+
+    def start_rollout_lengths(run_keys, learn_flag):
+        """K before the first decision: 0, or with exploring starts (training only) a
+        draw from the UP ladder per run."""
+        b = run_keys.shape[0]
+        if not config.exploring_starts:
+            return jnp.zeros((b,), jnp.int32)
+        draw = lambda key: ladder[jax.random.randint(
+            jax.random.fold_in(key, _EXPLORING_START_SALT), (), 0, ladder.shape[0])]
+        return jnp.where(learn_flag, jax.vmap(draw)(run_keys), 0).astype(jnp.int32)
 
     def learn(agent, buf, transitions: Transition, key):
         """Add the B transitions; 10 updates per transition, one after each addition's batch."""
@@ -178,14 +269,14 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         )
 
         def update(agent, k):
-            batch = replay.sample(buf, k, config.dqn.batch_size, NUM_FEATURES)
+            batch = replay.sample(buf, k, config.dqn.batch_size, size)
             return dqn.update(agent, batch)[0], None
 
         keys = jax.random.split(key, b * config.updates_per_transition)
         agent, _ = jax.lax.scan(update, agent, keys)
         return agent, buf
 
-    def play(meta: MetaState, run_keys, env_params, epsilon, learn_flag=True):
+    def play_with(init_runs, meta: MetaState, run_keys, env_params, epsilon, learn_flag):
         """Play B = ``len(run_keys)`` meta-episodes; learn from them if ``learn_flag``.
 
         Each decision is phase -> decide -> plan: the B runs take a phase, the
@@ -196,7 +287,8 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
 
         ``learn_flag`` may be a traced bool: training and the frozen evaluation of the
         metareasoner then share one compiled program (a ``lax.cond`` skips the learning).
-        ``env_params`` is one params object (shared): every run trains on it.
+        ``init_runs``: `Dyna.init` vmapped over the run keys, and over ``env_params``
+        too for per-run params (then every leaf of ``env_params`` has a leading axis B).
         """
         b = run_keys.shape[0]
         chex.assert_shape(run_keys, (b, 2))
@@ -229,9 +321,10 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
             return (meta, states, k, pending), (stats, planned, actions, stats.mean_return)
 
         zeros = jnp.zeros((b,), jnp.int32)
-        pending = (jnp.zeros((b, NUM_FEATURES), jnp.float32), zeros,
+        pending = (jnp.zeros((b, size), jnp.float32), zeros,
                    jnp.zeros((b,), jnp.float32), meta.key)
-        carry = (meta, init_runs(init_keys, env_params), zeros, pending)
+        carry = (meta, init_runs(init_keys, env_params),
+                 start_rollout_lengths(run_keys, learn_flag), pending)
         (meta, states, k, pending), (per_stats, plans, actions, js) = jax.lax.scan(
             decision, carry, jnp.arange(num_decisions))
         score = evaluate(states, eval_keys)
@@ -262,7 +355,21 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         return meta, result
 
     def greedy_actions(params, obs):
-        """The greedy meta-actions (UP / DOWN / NOOP indices) for features ``[B, 5]``."""
+        """The greedy meta-actions (UP / DOWN / NOOP indices) for features ``[B, F]`` (F: `num_features`)."""
         return jnp.argmax(dqn.q_values(params, obs), axis=-1)
 
-    return MetaTrainer(init=init, play=play, greedy_rollout_lengths=greedy_actions, config=config)
+    shared_init = shard_runs(dyna.init, (0, None), mesh)
+    per_run_init = shard_runs(dyna.init, (0, 0), mesh)
+
+    def play(meta: MetaState, run_keys, env_params, epsilon, learn_flag=True):
+        """Play B meta-episodes (see `play_with`), every run on the one ``env_params``."""
+        return play_with(shared_init, meta, run_keys, env_params, epsilon, learn_flag)
+
+    def play_per_run_params(meta: MetaState, run_keys, env_params, epsilon, learn_flag=True):
+        """Play B meta-episodes (see `play_with`), run i on ``env_params`` member i
+        (a leading axis B on every leaf)."""
+        chex.assert_tree_shape_prefix(env_params, (run_keys.shape[0],))
+        return play_with(per_run_init, meta, run_keys, env_params, epsilon, learn_flag)
+
+    return MetaTrainer(init=init, play=play, greedy_rollout_lengths=greedy_actions,
+                       config=config, play_per_run_params=play_per_run_params)

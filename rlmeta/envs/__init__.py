@@ -9,6 +9,7 @@ from rlmeta.envs.acrobot import AcrobotParams, AcrobotState
 from rlmeta.envs.core import Environment, reward_for, step_autoreset
 from rlmeta.envs.mountaincar import MountainCarParams, MountainCarState
 from rlmeta.envs.perturb import override, perturb
+from rlmeta.envs.randomisation import randomise
 from rlmeta.envs.registry import env_names, is_gymnax, make, preset_names, study_presets
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "override",
     "perturb",
     "preset_names",
+    "randomise",
     "reward_for",
     "step_autoreset",
     "study_presets",
