@@ -161,11 +161,12 @@ def prepare(config: AblationConfig, out: str) -> None:
 
 
 def load_results(out: str) -> dict:
-    """``{cell name: records}`` from the checkpoint (empty if none)."""
+    """``{cell name: records}`` from the checkpoint (empty if none; a damaged latest file
+    falls back to its previous one, `experiments.checkpoint.load`)."""
     from experiments import checkpoint
 
     path = os.path.join(out, CKPT)
-    return dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+    return dict(checkpoint.load(path)["results"]) if checkpoint.exists(path) else {}
 
 
 def pending(config: AblationConfig, out: str) -> list[str]:

@@ -26,8 +26,11 @@ class Rejected(Exception):
 
 
 def cli(argv, default, description: str):
-    """``tyro.cli`` of ``type(default)`` (``description`` heads ``--help``) where a
-    ValueError of a ``__post_init__`` becomes `Rejected`.
+    """``tyro.cli`` of ``type(default)`` (``description`` heads ``--help``) where every
+    refusal of the input becomes `Rejected`, one line naming the option: a ValueError
+    of a ``__post_init__`` (its message), a value that does not parse as the option's
+    type (`refusal`: ``--meta.batch-size expects an integer, got '3.5'``), a bad choice,
+    a missing value, an unrecognized option.
 
     tyro prints such errors in a box and exits; its parse-error hook (tyro._errors,
     private, present in tyro 1.0) lets us report them as one line instead. Without the
@@ -38,18 +41,107 @@ def cli(argv, default, description: str):
     try:
         from tyro import _errors
 
-        on_parse_error, failure = _errors.on_parse_error, _errors.InstantiationFailure
+        on_parse_error = _errors.on_parse_error
     except (ImportError, AttributeError):  # another tyro: its own error box
         with _dedented_field_docstrings():
             return tyro.cli(type(default), default=default, args=argv,
                             description=description)
 
     def hook(event):
-        if isinstance(event, failure):
-            raise Rejected(event.message)
+        message = refusal(event, argv)
+        if message is not None:
+            raise Rejected(message)
 
     with on_parse_error(hook), _dedented_field_docstrings():
         return tyro.cli(type(default), default=default, args=argv, description=description)
+
+
+def refusal(event, argv) -> str | None:
+    """One line for a tyro parse-error event (tyro._errors), naming the option and what
+    it expects; None for an event of a kind not known here (tyro's own box then).
+
+    A value that does not parse (an ``InstantiationFailure`` tied to an argument):
+    ``--seed expects an integer, got 'abc'``; the values given are read back from
+    ``argv``. A ``__post_init__`` refusal (not tied to an argument) keeps its message.
+    """
+    from tyro import _errors
+
+    if isinstance(event, _errors.InstantiationFailure):
+        if event.argument is None:
+            return event.message
+        flag = _flag(event.argument)
+        given = _given(argv, flag)
+        got = repr(" ".join(given)) if given is not None else event.message
+        return f"{flag} expects {_expects_of(event.argument)}, got {got}"
+    if isinstance(event, _errors.InvalidChoice):
+        return (f"{_flag(event.argument)} expects {_expects_of(event.argument)}, got "
+                f"{event.value!r}")
+    if isinstance(event, _errors.BadValue):
+        flag = _flag(event.argument)
+        if event.reason == "too_few_values":
+            return f"{flag} expects {_expects_of(event.argument)}, got no value"
+        return f"{flag} takes no value, got {event.offending_value!r}"
+    if isinstance(event, _errors.UnrecognizedArgs):
+        values = [t for t in event.tokens if not t.startswith("-")]
+        return (f"unrecognized argument{'s' if len(event.tokens) > 1 else ''}: "
+                f"{' '.join(event.tokens)} (--help lists the options"
+                + ("; a flag such as --no-progress takes no value)" if values else ")"))
+    return None
+
+
+def _flag(argument) -> str:
+    """The option's spelling (``--dyna.total-steps``)."""
+    return argument.lowered.name_or_flags[0]
+
+
+def _given(argv, flag) -> list[str] | None:
+    """The values the last ``flag`` in argv was given (tokens up to the next option, or
+    the part after ``=``); None if it is not there. ``_`` and ``-`` are one in names."""
+    def name(token):
+        return token.split("=", 1)[0].replace("_", "-")
+
+    found = None
+    for i, token in enumerate(argv):
+        if token.startswith("--") and name(token) == flag:
+            if "=" in token:
+                found = [token.split("=", 1)[1]]
+            else:
+                found = []
+                for value in argv[i + 1:]:
+                    if value.startswith("--"):
+                        break
+                    found.append(value)
+    return found
+
+
+_WORDS = {int: ("an integer", "integers"), float: ("a number", "numbers"),
+          str: ("a string", "strings")}
+
+
+def _expects_of(argument) -> str:
+    """What the option takes, in words (the metavar where its type is not one of ours)."""
+    field = argument.field
+    return _expects(getattr(field, "type_stripped", field.type)) or argument.lowered.metavar
+
+
+def _expects(kind, plural: bool = False) -> str | None:
+    """A value of the annotation ``kind`` in words (``"an integer"``; ``plural``:
+    ``"integers"``), None for a kind not described here."""
+    import types
+    import typing
+
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if kind in _WORDS:
+        return _WORDS[kind][plural]
+    if origin is typing.Literal:
+        return ("values among " if plural else "one of ") + ", ".join(map(str, args))
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        each = _expects(args[0], plural=True)
+        return f"{each} (space-separated)" if each else None
+    if origin in (typing.Union, types.UnionType):
+        parts = [_expects(a, plural) for a in args if a is not type(None)]
+        return None if None in parts else " or ".join(parts)
+    return None
 
 
 @contextlib.contextmanager

@@ -114,11 +114,12 @@ def prepare_output(config: StudyConfig) -> str:
 def check_comparison(other: str, out: str) -> None:
     """ValueError (one line) unless ``other`` (``--compare-to``) is another directory
     holding a study's evaluation results."""
+    from experiments import checkpoint
     from experiments.study import EVAL_CKPT
 
     if os.path.realpath(other) == os.path.realpath(out):
         raise ValueError(f"--compare-to {other} is this study's own directory")
-    if not os.path.exists(os.path.join(other, EVAL_CKPT)):
+    if not checkpoint.exists(os.path.join(other, EVAL_CKPT)):
         raise ValueError(f"--compare-to {other}: no evaluation results there "
                          f"({EVAL_CKPT}); run its --stage evaluate first")
 

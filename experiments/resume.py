@@ -18,8 +18,9 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
 
     Read from the checkpoints: training is finished when its ``next_batch`` reaches
     ``meta_episodes / meta.batch_size`` (or META is not scored), evaluation when every
-    approach has ``eval_runs`` scores. E.g. ``"train batch 55/200"``. A corrupted
-    checkpoint raises `CheckpointError` (reported as such, exit 3).
+    approach has ``eval_runs`` scores. E.g. ``"train batch 55/200"``. A damaged latest
+    checkpoint is replaced by its previous one here (`checkpoint.load`: the bad file set
+    aside, one warning line); both bad raise `CheckpointError` (reported as such, exit 3).
     """
     from experiments import checkpoint, study
 
@@ -27,7 +28,7 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
         num_batches = config.meta_episodes // config.meta.batch_size
         path = os.path.join(out, study.TRAIN_CKPT)
         try:
-            done = int(checkpoint.load(path)["next_batch"]) if os.path.exists(path) else 0
+            done = int(checkpoint.load(path)["next_batch"]) if checkpoint.exists(path) else 0
         except (KeyError, TypeError, ValueError) as e:
             raise checkpoint.CheckpointError(
                 f"{path} does not match this study ({e})") from None
@@ -39,7 +40,7 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
         num_batches = config.eval_runs // config.eval_batch_size
         path = os.path.join(out, study.EVAL_CKPT)
         try:
-            results = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
+            results = dict(checkpoint.load(path)["results"]) if checkpoint.exists(path) else {}
             for approach in config.approaches:
                 scores = results.get(approach, {}).get("score", [])
                 done = len(np.asarray(scores)) // config.eval_batch_size

@@ -20,8 +20,10 @@ trained and tested on gymnax's default params as changed by ``--train-env-params
 Every option is range-checked before anything is written (exit 2). One process at a
 time works on a results directory (``<out>/.lock``), and a study is resumed only under
 the code that started it unless ``--allow-code-change`` (docs/studies.md).
-Exit status: 0 done, 2 bad input / output directory / lock / code change, 3 a checkpoint
-that cannot be trusted or written (no space left), 130 interrupted.
+Exit status: 0 done, 2 bad input (one line naming the option) / output directory / lock /
+code change, 3 a checkpoint that cannot be trusted (the latest and its previous
+generation both bad: a bad latest alone falls back to the previous with a warning line)
+or written (no space left, the file named), 130 interrupted.
 """
 
 from __future__ import annotations

@@ -111,7 +111,8 @@ def load_train(config, out, trainer):
     path = os.path.join(out, TRAIN_CKPT)
     if not checkpoint.exists(path):
         return meta, 0, {}
-    saved = checkpoint.load(path)
+    # Only process 0 sets a damaged checkpoint aside (the others read the previous one).
+    saved = checkpoint.load(path, readonly=not is_main_process())
     try:
         meta = serialization.from_state_dict(meta, saved["meta"])
         return meta, int(saved["next_batch"]), dict(saved["records"])
@@ -191,7 +192,8 @@ def evaluate(config, out):
     our envs)."""
     _, params, dyna, trainer, mesh, play = _setup(config, "test", config.eval_batch_size)
     path = os.path.join(out, EVAL_CKPT)
-    done = dict(checkpoint.load(path)["results"]) if checkpoint.exists(path) else {}
+    done = (dict(checkpoint.load(path, readonly=not is_main_process())["results"])
+            if checkpoint.exists(path) else {})
     b = config.eval_batch_size
     num_batches = config.eval_runs // b
     total = len(config.approaches) * config.eval_runs

@@ -145,8 +145,9 @@ def validate(config: StudyConfig) -> None:
     if config.meta.replay_capacity < needed:
         raise ValueError(
             f"meta.replay_capacity ({config.meta.replay_capacity}) must hold every "
-            f"meta-transition: >= meta_episodes x dyna.num_phases = {config.meta_episodes} "
-            f"x {config.dyna.num_phases} = {needed} (--meta.replay-capacity {needed})")
+            f"meta-transition: >= meta_episodes x dyna.num_phases (dyna.total_steps / "
+            f"dyna.phase_steps) = {config.meta_episodes} x {config.dyna.num_phases} = "
+            f"{needed} (--meta.replay-capacity {needed})")
 
 
 def study_env(config: StudyConfig, split: str):

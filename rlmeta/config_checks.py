@@ -69,9 +69,17 @@ def check_positive(name: str, value) -> None:
     check_range(name, value, 0, low_open=True)
 
 
+# The largest count: sizes and counts are int32 in the compiled programs (jax's default
+# integer), so a larger one would overflow there, after the study had started.
+MAX_COUNT = 2**31 - 1
+
+
 def check_count(name: str, value, low: int = 1, high: int | None = None) -> None:
-    """Raise ValueError unless ``value`` is an integer in ``[low, high]`` (a size, a count)."""
+    """Raise ValueError unless ``value`` is an integer in ``[low, high]`` (a size, a count;
+    ``high`` None: at most `MAX_COUNT`)."""
     check_range(name, value, low, high, integer=True)
+    if high is None and value > MAX_COUNT:
+        raise ValueError(f"{name} must be at most {MAX_COUNT} (an int32), got {value}")
 
 
 def check_probability(name: str, value) -> None:

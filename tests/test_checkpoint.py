@@ -145,3 +145,38 @@ def test_describe_evaluation_results():
     assert checkpoint.describe(results) == "6 runs done: K=0 4, K=16 2"
     assert checkpoint.describe({"results": {}}) == "no runs done"
     assert checkpoint.describe(serialization.to_state_dict({"a": 1})) == "its previous state"
+
+
+def test_report_refuses_to_report_from_a_fallback(tmp_path, capsys, monkeypatch):
+    """`--stage report` with a damaged latest evaluation checkpoint: the study's own is
+    set aside and restored from ``.prev`` (as a resume would), another study's
+    (``--compare-to``) is only read; either way the report, a batch short, is not
+    written (exit 3, one line)."""
+    from experiments import report, run, study
+    from test_validation import SMOKE, _finish
+
+    written = []
+    monkeypatch.setattr(report, "write_all", lambda *args: written.append(args))
+    out, other = str(tmp_path / "out"), str(tmp_path / "other")
+    config = run.parse(SMOKE)
+    for directory in (out, other):
+        assert run.main([*SMOKE, "--out", directory, "--stage", "report"]) == 3  # no results
+        _finish(directory, config)
+        _finish(directory, config)  # the same again: a .prev
+    capsys.readouterr()
+    truncate(os.path.join(other, study.EVAL_CKPT))
+    before = snapshot(other)
+    args = [*SMOKE, "--out", out, "--stage", "report", "--compare-to", other]
+    assert run.main(args) == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "a resume would fall back to" in err
+    assert "the report needs the batch it lost" in err
+    assert snapshot(other) == before and not written
+    truncate(os.path.join(out, study.EVAL_CKPT))
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 3
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "kept as" in err and "resuming from" in err
+    assert not written
+    assert len([n for n in os.listdir(os.path.join(out, "evaluate")) if ".corrupt-" in n]) == 1
+    assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0  # restored
+    assert len(written) == 1

@@ -143,8 +143,9 @@ def test_damaged_latest_checkpoints_fall_back_one_batch(run_env, smoke_acrobot, 
     "args, message",
     [
         (["--env", "cartpole"], "unknown env 'cartpole'"),
-        (["--preset", "huge"], "invalid choice"),
-        (["--bogus", "3"], "Unrecognized options"),
+        (["--preset", "huge"],
+         "error: --preset expects one of paper, paper-literal, small, smoke, got 'huge'"),
+        (["--bogus", "3"], "error: unrecognized arguments: --bogus 3 (--help lists"),
         (["--preset", "smoke", "--dyna.total-steps", "0"],
          "error: dyna.total_steps must be a positive integer, got 0"),
         (["--preset", "smoke", "--dyna.phase-steps", "250"], "must divide"),
@@ -163,13 +164,10 @@ def test_bad_input_errors_and_writes_nothing(tmp_path, capsys, args, message):
     from experiments import run
 
     out = tmp_path / "out"
-    try:
-        code = run.main(["--env", "mountaincar", *args, "--out", str(out)])
-    except SystemExit as e:  # tyro's own parse errors exit
-        code = e.code
+    code = run.main(["--env", "mountaincar", *args, "--out", str(out)])
     stderr = capsys.readouterr().err
     assert code == 2
-    assert message in stderr.replace("\n", " ").replace("│", " ") or message in stderr
+    assert message in stderr and stderr.count("\n") == 1, stderr  # one line, tyro's too
     assert not out.exists()
 
 

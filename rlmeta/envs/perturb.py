@@ -119,16 +119,21 @@ def _convert(name: str, value, current):
             if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError
             return text.lower() in ("true", "1")
-        if jnp.issubdtype(kind, jnp.integer):
-            number = float(text)
-            if number != int(number):
-                raise ValueError
-            return int(number)
         number = float(text)
-    except (TypeError, ValueError):
+        if jnp.issubdtype(kind, jnp.integer):
+            if number != int(number):  # int(inf) raises OverflowError
+                raise ValueError
+            number = int(number)
+    except (TypeError, ValueError, OverflowError):
         kind_name = ("a bool" if kind == jnp.bool_ else
                      "an int" if jnp.issubdtype(kind, jnp.integer) else "a float")
         raise ValueError(f"env params field {name!r} takes {kind_name}, got {value!r}") from None
+    if jnp.issubdtype(kind, jnp.integer):
+        low, high = int(jnp.iinfo(kind).min), int(jnp.iinfo(kind).max)
+        if not low <= number <= high:
+            raise ValueError(f"env params field {name!r} must be an int in [{low}, {high}] "
+                             f"({kind}), got {value!r}")
+        return number
     if not jnp.isfinite(number):
         raise ValueError(f"env params field {name!r} must be finite, got {value!r}")
     return number
