@@ -37,6 +37,7 @@ class CheckpointError(RuntimeError):
 
 
 def _fsync_dir(directory: str) -> None:
+    """fsync ``directory`` (so a rename in it survives a crash)."""
     fd = os.open(directory, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -88,6 +89,7 @@ def exists(path: str) -> bool:
 
 
 def _encode(tree: Any) -> bytes:
+    """The bytes of a checkpoint file holding ``tree``."""
     payload = serialization.msgpack_serialize(serialization.to_state_dict(tree))
     return MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
 
@@ -140,6 +142,7 @@ def describe(tree: Any) -> str:
 
 
 def _warn(message: str) -> None:
+    """`load`'s default ``warn``: one ``warning: ...`` line on stderr."""
     print(f"warning: {message}", file=sys.stderr)
 
 
