@@ -230,7 +230,7 @@ def run_cells(config: AblationConfig, out: str) -> None:
 def main(argv=None) -> int:
     """The CLI: parse, lock and record the output directory, run the cells, report."""
     from experiments.checkpoint import CheckpointError
-    from experiments.cli_parsing import error_text
+    from experiments.cli_parsing import error_text, interrupted
     from experiments.lock import StudyLock
     from experiments.output import check_output_path
     from experiments.study import DivergedError
@@ -263,9 +263,7 @@ def main(argv=None) -> int:
         print(f"error: {error_text(e)}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        print("\ninterrupted: every finished batch is saved; rerun the same command to resume",
-              file=sys.stderr)
-        return 130
+        return interrupted()
     finally:
         lock.release()
     return 0

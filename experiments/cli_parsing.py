@@ -1,6 +1,7 @@
 """What the two CLIs (`experiments.run`, `experiments.ablation`) share: tyro parsing
 that reports a config's refusal as one line (`cli`, `Rejected`, `qualify`), the pre-scan
-of an option that picks the defaults (`prescan`), and one line per error (`error_text`)."""
+of an option that picks the defaults (`prescan`), one line per error (`error_text`), and
+the line and exit status of an interrupted command (`interrupted`)."""
 
 from __future__ import annotations
 
@@ -183,6 +184,19 @@ def qualify(message: str, argv) -> str:
     options = {a[2:].split("=", 1)[0].replace("-", "_") for a in argv if a.startswith("--")}
     matches = sorted(o for o in options if o.endswith("." + name))
     return matches[0] + message[len(name):] if len(matches) == 1 else message
+
+
+INTERRUPTED = 130  # the exit status of a command stopped by Ctrl-C
+
+
+def interrupted() -> int:
+    """Say on stderr that a resumable command was interrupted (every finished batch is
+    saved) and return its exit status, `INTERRUPTED`."""
+    import sys
+
+    print("\ninterrupted: every finished batch is saved; rerun the same command to resume",
+          file=sys.stderr)
+    return INTERRUPTED
 
 
 def error_text(e: BaseException) -> str:

@@ -37,7 +37,8 @@ from rlmeta.parallel import host_device_flag
 
 host_device_flag()
 
-from experiments.cli_parsing import Rejected, cli, error_text, prescan, qualify  # noqa: E402
+from experiments.cli_parsing import (Rejected, cli, error_text, interrupted,  # noqa: E402
+                                     prescan, qualify)
 from experiments.output import (check_comparison, output_dir, prepare_output,  # noqa: E402
                                 take_lock)
 from experiments.presets import preset_config  # noqa: E402
@@ -144,9 +145,7 @@ def _run(config: StudyConfig, locks: list) -> int:
         print(f"error: {error_text(e)}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        print("\ninterrupted: everything up to the last finished batch is saved; "
-              "rerun the same command to resume", file=sys.stderr)
-        return 130
+        return interrupted()
     return 0
 
 

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from experiments import checkpoint
@@ -235,3 +236,68 @@ def test_no_space_while_reporting_exit_3_then_report_alone_finishes(smoke_acrobo
         f for f in snapshot(smoke_acrobot) if f.startswith("figures")}
     assert "after - before" in written["comparison.md"].decode()
     assert json.loads(written["comparison.json"])["before"] == smoke_acrobot
+
+
+def _probe(args, env):
+    return subprocess.run([sys.executable, "-m", "tools.meta_probe", *args], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=900)
+
+
+def test_meta_probe_reproduces_the_study_and_resumes(run_env, smoke_acrobot, tmp_path):
+    """tools.meta_probe on the study's own test env and evaluation seeds gives exactly the
+    study's evaluation of META and of every schedule (the same programs, the same keys);
+    rerun, it computes nothing and writes the same report; RANDOM plays every
+    meta-action."""
+    from experiments.study import EVAL_SEED_OFFSET, EVAL_CKPT
+
+    out = str(tmp_path / "probe")
+    args = [smoke_acrobot, "--env-preset", "paper-test", "--env-params", SUBSTEPS,
+            "--seed", str(0 + EVAL_SEED_OFFSET), "--runs", "2", "--batch-size", "2",
+            "--out", out, "--no-progress"]
+    result = _probe(args, run_env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    with open(os.path.join(out, "probe.json")) as f:
+        probe = json.load(f)
+    study = dict(checkpoint.load(os.path.join(smoke_acrobot, EVAL_CKPT))["results"])
+    rows = {"META acrobot": "META", **{s: s for s in
+                                       ("K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC")}}
+    assert set(probe["scores"]) == {*rows, "RANDOM"}
+    for row, approach in rows.items():
+        assert probe["scores"][row] == np.asarray(study[approach]["score"]).tolist(), row
+    results = dict(checkpoint.load(os.path.join(out, "checkpoint.msgpack"))["results"])
+    assert set(np.unique(np.diff(np.asarray(results["RANDOM"]["rollout_lengths"]), axis=1,
+                                 prepend=0))) - {0}  # K moved
+    with open(os.path.join(out, "config.json")) as f:
+        record = json.load(f)
+    assert record["rows"]["META acrobot"]["study"] == smoke_acrobot
+    text = open(os.path.join(out, "probe.md")).read()
+    assert "META acrobot minus row" in text and "| INC-DEC |" in text
+    again = _probe(args, run_env)
+    assert again.returncode == 0 and "batch" not in again.stdout
+    assert open(os.path.join(out, "probe.md")).read() == text
+    # Another probe in the same directory is refused, naming what differs.
+    other = _probe([*args[:-3], "--runs", "4", "--out", out, "--no-progress"], run_env)
+    assert other.returncode == 2 and "runs" in other.stderr
+
+
+def test_meta_probe_on_randomised_validation_envs(run_env, smoke_acrobot, tmp_path):
+    """--randomised: every run on its own params, drawn within the env's declared ranges
+    and recorded per run, the same in every row (paired)."""
+    from rlmeta.envs import make
+    from rlmeta.envs.randomisation import ranges
+
+    out = str(tmp_path / "validation")
+    args = [smoke_acrobot, "--env-preset", "paper-train", "--env-params", SUBSTEPS,
+            "--randomised", "--runs", "2", "--batch-size", "2", "--out", out, "--no-progress"]
+    result = _probe(args, run_env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    with open(os.path.join(out, "probe.json")) as f:
+        probe = json.load(f)
+    assert probe["probe"]["randomised"] and len(probe["scores"]) == 8
+    assert all(np.all(np.isfinite(s)) and len(s) == 2 for s in probe["scores"].values())
+    results = dict(checkpoint.load(os.path.join(out, "checkpoint.msgpack"))["results"])
+    declared = ranges("acrobot", make("acrobot", "paper-train")[1])
+    for field, (low, high) in declared.items():
+        values = [np.asarray(results[row][f"env_params.{field}"]) for row in results]
+        assert all(np.array_equal(v, values[0]) for v in values), field
+        assert np.all((values[0] >= low) & (values[0] < high)) and values[0][0] != values[0][1]

@@ -182,8 +182,12 @@ def test_per_run_params_are_used_and_deterministic(setup):
     np.testing.assert_allclose(reversed_.score[::-1], frozen.score, rtol=1e-5)
     np.testing.assert_allclose(reversed_.stats.mean_return[::-1], frozen.stats.mean_return,
                                rtol=1e-5)
-    # Run i's params are its own: the runs on different physics score differently.
-    assert len(set(np.asarray(frozen.score).tolist())) > 1
+    # Run i's params are its own: four runs of one seed on four physics differ (on one
+    # physics they would be one run four times).
+    same_seed = jnp.stack([keys[0]] * 4)
+    _, physics = play(trained, same_seed, batch, 0.0, False)
+    losses = np.asarray(physics.stats.model_validation_loss)
+    assert len({tuple(row) for row in losses.tolist()}) == 4
 
 
 def test_per_run_params_equal_shared_params_when_all_alike():

@@ -153,7 +153,7 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
     import jax
     from tqdm import tqdm
 
-    from experiments.study import _append, _stats_dict, check_finite
+    from experiments.study import _append, _randomised_params, _stats_dict, check_finite
     from rlmeta import schedules
     from rlmeta.dyna import make_dyna
     from rlmeta.envs import make, override, randomise
@@ -220,7 +220,9 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
                 else:
                     stats, plans, score = to_host(run_schedule(keys, batch_params(j), ks)[1:])
                 new = {"score": score, "rollout_lengths": plans.rollout_length,
-                       **_stats_dict(stats), **_stats_dict(plans, "plan.")}
+                       **_stats_dict(stats), **_stats_dict(plans, "plan."),
+                       **(_randomised_params(first.env, params, batch_params(j))
+                          if args.randomised else {})}
                 check_finite(new, f"{row} batch {j + 1}")
                 records = _append(records, new)
                 results[row] = records
@@ -381,6 +383,7 @@ def parse(argv):
 def main(argv=None) -> int:
     """The CLI: check the studies and the probe directory, compute, report."""
     from experiments.checkpoint import CheckpointError
+    from experiments.cli_parsing import interrupted
     from experiments.lock import StudyLock
     from experiments.study import DivergedError
 
@@ -409,9 +412,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        print("\ninterrupted: every finished batch is saved; rerun the same command to "
-              "resume", file=sys.stderr)
-        return 130
+        return interrupted()
     finally:
         lock.release()
     return 0

@@ -1,0 +1,294 @@
+"""The metareasoner screen (issue 41): which of the options beyond the paper makes META
+learn on its training env and carry over to envs it did not train on?
+
+    python -m experiments.screen --env acrobot            # every stage, resumable
+    python -m experiments.screen --env acrobot --stage report
+    python -m experiments.screen --env mountaincar --dry-run   # print the commands
+
+The design and the selection rule (`RULE`) are fixed here, before the first cell runs,
+and recorded in ``runs/screen-<env>/config.json`` when the screen starts. One factor at a
+time, then the combination of those that help, each a reduced meta-training
+(`META_EPISODES` meta-episodes at the paper's B = 10, meta-training seed `TRAIN_SEED` in
+every cell, so that meta-episode i of every cell trains on the same inner seed):
+
+- ``base``: the paper's metareasoner (the ``paper`` preset, no option);
+- ``exploring-starts``: ``--meta.exploring-starts``;
+- ``domain-randomisation``: ``--meta.domain-randomisation``;
+- ``model-error``: ``--meta.model-error-features``;
+- ``combination``: the options of every single-factor cell that helps (`RULE`), when at
+  least two help.
+
+Each cell is a study directory ``runs/screen-<env>/<cell>`` made by ``python -m
+experiments.run ... --approaches META --stage train`` (never evaluated on
+``paper-test``). Its greedy META is then scored by `tools.meta_probe` twice:
+
+- on ``paper-train``, 32 seeds no study uses (`tools.meta_probe.PROBE_SEED`), beside
+  random meta-actions and the schedules: the rows join the probe of the paper studies
+  (``runs/probe-<env>-paper-train``), so every row there is paired;
+- on the validation envs: 32 runs (run seeds `tools.meta_probe.VALIDATION_SEED`), run
+  i on its own env params drawn from the env's domain-randomisation distribution about
+  ``paper-train`` (`rlmeta.envs.randomisation`; params seed
+  `tools.meta_probe.VALIDATION_PARAMS_SEED`), beside the paper study's META (the
+  ``paper`` preset's 2000 meta-episodes, ``runs/<env>-paper-projection``), random
+  meta-actions and the schedules (``runs/screen-<env>/validation``).
+
+``screen.md`` and ``screen.json`` hold the rule, the validation envs, every cell's
+numbers and the rule's verdict; the winner's full study is then run by hand from a
+pinned worktree (docs/studies.md), with the command the report prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+META_EPISODES = 500
+TRAIN_SEED = 1  # meta-training seed of every cell (the paper studies use 0)
+CELLS = {
+    "base": [],
+    "exploring-starts": ["--meta.exploring-starts"],
+    "domain-randomisation": ["--meta.domain-randomisation"],
+    "model-error": ["--meta.model-error-features"],
+}
+FACTORS = ("exploring-starts", "domain-randomisation", "model-error")
+COMBINATION = "combination"
+
+RULE = (
+    "Selection rule (fixed before the first cell runs; per env). "
+    "P = paper-train, 32 probe seeds; V = the validation envs, 32 runs each on its own "
+    "params drawn from the randomisation distribution; all differences paired over runs. "
+    "A cell LEARNED if its greedy META minus RANDOM on P has a 95% bootstrap CI above 0. "
+    "A factor HELPS if its single-factor cell's META minus the base cell's META on V has "
+    "a positive mean. If two or more factors help, a combination cell with all of them is "
+    "trained the same way. A cell CARRIES OVER if on V its META minus the paper study's "
+    "META (2000 meta-episodes) and its META minus the best schedule on V (the highest "
+    "mean of K=0, K=16, K=32, DEC, INC, INC-DEC) both have a positive mean. "
+    "The winner is, among the non-base cells that learned and carry over, the one with "
+    "the highest mean on V; if there is none, the verdict is 'none' (the finding), and "
+    "the paper's metareasoner stays the only one. The winner is then trained at 2000 "
+    "meta-episodes (seed 0, as the paper study) and scored on paper-test with the paper "
+    "study's evaluation seeds; paper-test is used for nothing before that."
+)
+
+
+def screen_dir(env: str) -> str:
+    """``runs/screen-<env>``."""
+    return os.path.join("runs", f"screen-{env}")
+
+
+def paper_study(env: str) -> str:
+    """The paper preset's study of ``env`` (its META is the screen's reference)."""
+    return os.path.join("runs", f"{env}-paper-projection")
+
+
+def train_command(env: str, cell: str, options: list[str]) -> list[str]:
+    """The meta-training of one cell (``python -m experiments.run ...``)."""
+    return [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
+            "--stage", "train", "--meta-episodes", str(META_EPISODES),
+            "--seed", str(TRAIN_SEED), "--out", os.path.join(screen_dir(env), cell),
+            "--no-progress", *options]
+
+
+def probe_commands(env: str, cells: list[str]) -> list[list[str]]:
+    """The two probes that score ``cells``: on paper-train, and on the validation envs
+    (with the paper study's META)."""
+    from tools import meta_probe
+
+    dirs = [os.path.join(screen_dir(env), c) for c in cells]
+    probe = [sys.executable, "-m", "tools.meta_probe"]
+    return [
+        [*probe, *dirs, "--env-preset", "paper-train", "--no-progress",
+         "--out", os.path.join("runs", f"probe-{env}-paper-train")],
+        [*probe, paper_study(env), *dirs, "--env-preset", "paper-train", "--randomised",
+         "--seed", str(meta_probe.VALIDATION_SEED),
+         "--params-seed", str(meta_probe.VALIDATION_PARAMS_SEED), "--no-progress",
+         "--out", os.path.join(screen_dir(env), "validation")],
+    ]
+
+
+def prepare(env: str) -> dict:
+    """Record the screen in ``runs/screen-<env>/config.json`` (the rule, cells, seeds,
+    validation envs) if new; the record."""
+    from experiments import checkpoint
+    from experiments.resume import git_commit, utc_now
+    from rlmeta.envs import make
+    from rlmeta.envs.randomisation import ranges
+    from tools import meta_probe
+
+    path = os.path.join(screen_dir(env), "config.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    _, params = make(env, "paper-train")
+    record = {
+        "screen": {"env": env, "meta_episodes": META_EPISODES, "train_seed": TRAIN_SEED,
+                   "cells": CELLS, "factors": list(FACTORS)},
+        "rule": RULE,
+        "validation_envs": {"base": "paper-train", "ranges": ranges(env, params),
+                            "params_seed": meta_probe.VALIDATION_PARAMS_SEED,
+                            "run_seed": meta_probe.VALIDATION_SEED, "runs": 32},
+        "probe_seed": meta_probe.PROBE_SEED,
+        "git_commit": git_commit(), "created": utc_now(),
+    }
+    os.makedirs(screen_dir(env), exist_ok=True)
+    checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
+    return record
+
+
+def _scores(probe_dir: str) -> dict:
+    """``{row: [runs] scores}`` of a probe's finished rows (empty without one)."""
+    path = os.path.join(probe_dir, "probe.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return {r: np.asarray(s, np.float64) for r, s in json.load(f)["scores"].items()}
+
+
+def verdict(env: str, train_scores: dict, validation_scores: dict) -> dict:
+    """Apply `RULE` to the probes' scores: per cell whether it learned, helps, carries
+    over, with the paired differences; the combination's factors; the winner (or
+    "none", or None while cells are missing)."""
+    from experiments.report import mean_se, paired_difference
+    from tools.meta_probe import RANDOM, SCHEDULES
+
+    paper = f"META {os.path.basename(paper_study(env))}"
+    schedules = [s for s in SCHEDULES if s in validation_scores]
+    best = (max(schedules, key=lambda s: validation_scores[s].mean())
+            if len(schedules) == len(SCHEDULES) else None)
+    cells, missing = {}, []
+    for cell in [*CELLS, COMBINATION]:
+        row = f"META {cell}"
+        if row not in train_scores or row not in validation_scores or RANDOM not in \
+                train_scores or paper not in validation_scores or best is None:
+            missing.append(cell)
+            continue
+        learned = paired_difference(train_scores[row], train_scores[RANDOM])
+        v = validation_scores[row]
+        vs_paper = paired_difference(v, validation_scores[paper])
+        vs_best = paired_difference(v, validation_scores[best])
+        cells[cell] = {"validation": mean_se(v), "minus_random_on_train": learned,
+                       "learned": learned["ci95"][0] > 0,
+                       "minus_paper_meta_on_validation": vs_paper,
+                       "minus_best_schedule_on_validation": vs_best,
+                       "carries_over": vs_paper["mean"] > 0 and vs_best["mean"] > 0}
+    for factor in FACTORS:
+        if factor in cells and "base" in cells:
+            d = paired_difference(validation_scores[f"META {factor}"],
+                                  validation_scores["META base"])
+            cells[factor]["minus_base_on_validation"] = d
+            cells[factor]["helps"] = d["mean"] > 0
+    singles_done = all(c in cells for c in ("base", *FACTORS))
+    helping = [f for f in FACTORS if singles_done and cells[f]["helps"]]
+    needs_combination = singles_done and len(helping) >= 2
+    done = singles_done and (not needs_combination or COMBINATION in cells)
+    winner = None
+    if done:
+        candidates = [c for c in cells if c != "base" and (c != COMBINATION or
+                                                           needs_combination)
+                      and cells[c]["learned"] and cells[c]["carries_over"]]
+        winner = (max(candidates, key=lambda c: cells[c]["validation"][0])
+                  if candidates else "none")
+    return {"cells": cells, "missing": missing, "best_schedule_on_validation": best,
+            "helping_factors": helping if singles_done else None,
+            "needs_combination": needs_combination, "winner": winner}
+
+
+def combination_options(helping: list[str]) -> list[str]:
+    """The options of the combination cell: every helping factor's."""
+    return [arg for factor in helping for arg in CELLS[factor]]
+
+
+def report(env: str) -> str:
+    """screen.md / screen.json from the probes; the markdown."""
+    from experiments import checkpoint
+
+    record = prepare(env)
+    train = _scores(os.path.join("runs", f"probe-{env}-paper-train"))
+    validation = _scores(os.path.join(screen_dir(env), "validation"))
+    result = verdict(env, train, validation)
+    fmt = lambda d: f"{d['mean']:+.1f} ± {d['se']:.1f} [{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]"
+    ranges = record["validation_envs"]["ranges"]
+    lines = [f"# Metareasoner screen: {env}", "", f"Started {record['created']} at commit "
+             f"{record['git_commit']}. The rule, as recorded then:", "", f"> {RULE}", "",
+             "Validation envs: paper-train with each run's "
+             + ", ".join(f"{k} ~ U[{lo:.4g}, {hi:.4g})" for k, (lo, hi) in ranges.items())
+             + f" (params seed {record['validation_envs']['params_seed']}, run seed "
+             f"{record['validation_envs']['run_seed']}, 32 runs; `rlmeta.envs.randomisation`).",
+             "", f"Cells: {META_EPISODES} meta-episodes each at B = 10, meta-training seed "
+             f"{TRAIN_SEED}. Best schedule on V: {result['best_schedule_on_validation']}.", "",
+             "| cell | META - RANDOM on paper-train | learned | V score | "
+             "- base on V | - paper META on V | - best schedule on V | carries over |",
+             "|---|---|---|---|---|---|---|---|"]
+    for cell, c in result["cells"].items():
+        base = fmt(c["minus_base_on_validation"]) if "minus_base_on_validation" in c else ""
+        lines.append(f"| {cell} | {fmt(c['minus_random_on_train'])} | "
+                     f"{'yes' if c['learned'] else 'no'} | {c['validation'][0]:.1f} ± "
+                     f"{c['validation'][1]:.1f} | {base} | "
+                     f"{fmt(c['minus_paper_meta_on_validation'])} | "
+                     f"{fmt(c['minus_best_schedule_on_validation'])} | "
+                     f"{'yes' if c['carries_over'] else 'no'} |")
+    lines += ["", f"Cells not scored yet: {', '.join(result['missing']) or 'none'}.",
+              f"Factors that help: {result['helping_factors']}.",
+              f"Winner: {result['winner'] if result['winner'] else 'not decided yet'}."]
+    text = "\n".join(lines) + "\n"
+    checkpoint.atomic_write_text(os.path.join(screen_dir(env), "screen.md"), text)
+    checkpoint.atomic_write_text(os.path.join(screen_dir(env), "screen.json"),
+                                 json.dumps({**record, "verdict": result}, indent=2))
+    return text
+
+
+def _run(command: list[str], dry_run: bool) -> None:
+    print("$ " + " ".join(command[1:] if command[0] == sys.executable else command),
+          flush=True)
+    if not dry_run:
+        subprocess.run(command, check=True)
+
+
+def main(argv=None) -> int:
+    """The CLI: record the screen, train and score the single-factor cells, then the
+    combination if the rule asks for it, and report."""
+    from experiments.cli_parsing import interrupted
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.screen",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", choices=("acrobot", "mountaincar"), required=True)
+    parser.add_argument("--stage", choices=("all", "report"), default="all")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the commands of the stages, run nothing")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        if not args.dry_run:
+            prepare(args.env)
+        if args.stage == "all":
+            for cell, options in CELLS.items():
+                _run(train_command(args.env, cell, options), args.dry_run)
+            for command in probe_commands(args.env, list(CELLS)):
+                _run(command, args.dry_run)
+            if not args.dry_run:
+                result = verdict(args.env, _scores(os.path.join(
+                    "runs", f"probe-{args.env}-paper-train")),
+                    _scores(os.path.join(screen_dir(args.env), "validation")))
+                if result["needs_combination"]:
+                    _run(train_command(args.env, COMBINATION,
+                                       combination_options(result["helping_factors"])),
+                         False)
+                    for command in probe_commands(args.env, [*CELLS, COMBINATION]):
+                        _run(command, False)
+        if not args.dry_run:
+            print(report(args.env), end="")
+    except subprocess.CalledProcessError as e:
+        print(f"error: a stage failed (exit {e.returncode}): {' '.join(e.cmd[1:])}",
+              file=sys.stderr)
+        return e.returncode or 3
+    except KeyboardInterrupt:
+        return interrupted()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

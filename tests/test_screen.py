@@ -1,0 +1,99 @@
+"""The metareasoner screen's rule (experiments.screen.verdict) on hand-made scores, and
+its commands."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import screen
+from tools.meta_probe import RANDOM, SCHEDULES
+
+PAPER = "META acrobot-paper-projection"
+COMBINATION = screen.COMBINATION
+
+
+def _noise(seed, n=32):
+    return np.random.default_rng(seed).normal(0.0, 1.0, n)
+
+
+def _probes(cells_train: dict, cells_validation: dict):
+    """P and V scores: RANDOM at -150 on P; the schedules at -140 .. -135 on V (K=32 the
+    best at -130), the paper's META at -133 on V; cells at the given means (+ noise)."""
+    train = {RANDOM: -150 + _noise(0)}
+    validation = {s: -140 + i + _noise(1 + i) for i, s in enumerate(SCHEDULES)}
+    validation["K=32"] = -130 + _noise(9)
+    validation[PAPER] = -133 + _noise(10)
+    for i, (cell, mean) in enumerate(cells_train.items()):
+        train[f"META {cell}"] = mean + _noise(20 + i)
+    for i, (cell, mean) in enumerate(cells_validation.items()):
+        validation[f"META {cell}"] = mean + _noise(40 + i)
+    return train, validation
+
+
+def _per_cell(*means):
+    """``{cell: mean}`` for the base and single-factor cells, in `screen.CELLS` order."""
+    return dict(zip(screen.CELLS, means))
+
+
+def test_rule_picks_the_cell_that_learned_and_carries_over():
+    # base learned but stays below the schedules; exploring starts learned and beats the
+    # paper's META and the best schedule on V; domain randomisation beats them on V but
+    # did not learn; model error learned, beats base, not the best schedule.
+    train, validation = _probes(_per_cell(-140, -135, -150, -140),
+                                _per_cell(-138, -125, -120, -132))
+    v = screen.verdict("acrobot", train, validation)
+    assert v["best_schedule_on_validation"] == "K=32"
+    cells = v["cells"]
+    assert [cells[c]["learned"] for c in screen.CELLS] == [True, True, False, True]
+    assert cells["exploring-starts"]["carries_over"]
+    assert cells["domain-randomisation"]["carries_over"]
+    assert not cells["model-error"]["carries_over"]
+    assert v["helping_factors"] == ["exploring-starts", "domain-randomisation", "model-error"]
+    # Two or more factors help: the combination must be trained before a winner.
+    assert v["needs_combination"] and v["winner"] is None and v["missing"] == ["combination"]
+    assert screen.combination_options(v["helping_factors"]) == [
+        "--meta.exploring-starts", "--meta.domain-randomisation",
+        "--meta.model-error-features"]
+    # The combination learned but scores below exploring starts on V: ES wins (DR, higher
+    # on V, did not learn).
+    train["META combination"] = -136 + _noise(60)
+    validation["META combination"] = -128 + _noise(61)
+    v = screen.verdict("acrobot", train, validation)
+    assert v["winner"] == "exploring-starts"
+    train["META combination"] = -130 + _noise(60)
+    validation["META combination"] = -122 + _noise(61)
+    assert screen.verdict("acrobot", train, validation)["winner"] == COMBINATION
+
+
+def test_rule_says_none_when_nothing_carries_over():
+    train, validation = _probes(_per_cell(-140, -140, -140, -140),
+                                _per_cell(-138, -136, -150, -150))
+    v = screen.verdict("acrobot", train, validation)
+    assert v["helping_factors"] == ["exploring-starts"] and not v["needs_combination"]
+    assert v["winner"] == "none"
+
+
+def test_rule_waits_for_missing_rows():
+    train, validation = _probes({"base": -140}, {"base": -138})
+    v = screen.verdict("acrobot", train, validation)
+    assert v["winner"] is None and set(v["missing"]) == {*screen.FACTORS, COMBINATION}
+
+
+def test_commands():
+    train = screen.train_command("mountaincar", "model-error",
+                                 screen.CELLS["model-error"])
+    assert train[1:] == ["-m", "experiments.run", "--env", "mountaincar", "--approaches",
+                         "META", "--stage", "train", "--meta-episodes", "500", "--seed", "1",
+                         "--out", "runs/screen-mountaincar/model-error", "--no-progress",
+                         "--meta.model-error-features"]
+    on_train, on_validation = screen.probe_commands("acrobot", ["base"])
+    assert on_train[-1] == "runs/probe-acrobot-paper-train"
+    assert "--randomised" in on_validation and on_validation[3] == "runs/acrobot-paper-projection"
+    # Every cell's options parse as a study (the options exist and validate).
+    from experiments.run import parse
+
+    for cell, options in screen.CELLS.items():
+        config = parse(["--env", "acrobot", "--approaches", "META", *options])
+        assert config.meta.exploring_starts == (cell == "exploring-starts")
+        assert config.meta.domain_randomisation == (cell == "domain-randomisation")
+        assert config.meta.model_error_features == (cell == "model-error")
