@@ -243,7 +243,8 @@ def _probe(args, env):
                           env=env, capture_output=True, text=True, timeout=900)
 
 
-def test_meta_probe_reproduces_the_study_and_resumes(run_env, smoke_acrobot, tmp_path):
+def test_meta_probe_reproduces_the_study_and_resumes(run_env, smoke_acrobot, tmp_path,
+                                                     capsys):
     """tools.meta_probe on the study's own test env and evaluation seeds gives exactly the
     study's evaluation of META and of every schedule (the same programs, the same keys);
     rerun, it computes nothing and writes the same report; RANDOM plays every
@@ -272,12 +273,14 @@ def test_meta_probe_reproduces_the_study_and_resumes(run_env, smoke_acrobot, tmp
     assert record["rows"]["META acrobot"]["study"] == smoke_acrobot
     text = open(os.path.join(out, "probe.md")).read()
     assert "META acrobot minus row" in text and "| INC-DEC |" in text
-    again = _probe(args, run_env)
-    assert again.returncode == 0 and "batch" not in again.stdout
+    # In this process (nothing left to compile or compute): a rerun only reports, the
+    # same text; another probe in the same directory is refused, naming what differs.
+    from tools import meta_probe
+
+    assert meta_probe.main(args) == 0 and "batch" not in capsys.readouterr().out
     assert open(os.path.join(out, "probe.md")).read() == text
-    # Another probe in the same directory is refused, naming what differs.
-    other = _probe([*args[:-3], "--runs", "4", "--out", out, "--no-progress"], run_env)
-    assert other.returncode == 2 and "runs" in other.stderr
+    assert meta_probe.main([*args[:-3], "--runs", "4", "--out", out, "--no-progress"]) == 2
+    assert "differs in: runs" in capsys.readouterr().err
 
 
 def test_meta_probe_on_randomised_validation_envs(run_env, smoke_acrobot, tmp_path):

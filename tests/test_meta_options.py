@@ -204,6 +204,8 @@ def test_per_run_params_equal_shared_params_when_all_alike():
                                                    False)[1]
     np.testing.assert_array_equal(per_run.actions, shared.actions)
     np.testing.assert_allclose(per_run.score, shared.score, rtol=1e-5)
+    np.testing.assert_allclose(per_run.stats.model_validation_loss,
+                               shared.stats.model_validation_loss, rtol=1e-5)
     with pytest.raises(AssertionError):  # a batch of the wrong size
         trainer.play_per_run_params(meta, keys, perturb(params, 3), 0.5, False)
 
