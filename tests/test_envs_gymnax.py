@@ -137,6 +137,8 @@ def test_declared_structure_bounds_follow_the_params():
     (["gravity=1", "gravity=2"], "set more than once"),
     (["gravity=inf"], "must be finite"),
     ("gravity=1", "a list of name=value"),
+    (["max_steps_in_episode=0"], "'max_steps_in_episode' is a count and must be >= 1"),
+    (["max_steps_in_episode=-5"], "is a count and must be >= 1, got '-5'"),
 ])
 def test_override_refusals(bad, message):
     _, params = make("gymnax:CartPole-v1")

@@ -77,7 +77,8 @@ def override(params: Any, assignments) -> Any:
 
     Raises:
       ValueError: for a malformed assignment, a field named twice, an unknown field (the
-        message lists the valid ones), a non-scalar field, or a value of the wrong type.
+        message lists the valid ones), a non-scalar field, a value of the wrong type, or
+        a count (`POSITIVE_COUNTS`) below 1.
     """
     if isinstance(assignments, str):
         raise ValueError(f"assignments must be a list of name=value, got the string "
@@ -108,6 +109,11 @@ def override(params: Any, assignments) -> Any:
     return params.replace(**replacements)
 
 
+# Int fields that count something (steps of an episode, integrator sub-steps): an
+# override must be at least 1 (0 or a negative count runs no episode or no physics).
+POSITIVE_COUNTS = ("max_steps_in_episode", "num_substeps")
+
+
 def _convert(name: str, value, current):
     """``value`` as the type of ``current`` (a field's value), or ValueError."""
     kind = jnp.asarray(current).dtype
@@ -133,6 +139,9 @@ def _convert(name: str, value, current):
         if not low <= number <= high:
             raise ValueError(f"env params field {name!r} must be an int in [{low}, {high}] "
                              f"({kind}), got {value!r}")
+        if name in POSITIVE_COUNTS and number < 1:
+            raise ValueError(f"env params field {name!r} is a count and must be >= 1, "
+                             f"got {value!r}")
         return number
     if not jnp.isfinite(number):
         raise ValueError(f"env params field {name!r} must be finite, got {value!r}")
