@@ -1,5 +1,6 @@
-"""The metareasoner screen's rule (experiments.screen.verdict) on hand-made scores, and
-its commands."""
+"""The metareasoner screen's rule (experiments.screen.verdict) on hand-made scores, its
+commands, and how the probe (tools.meta_probe, which scores its cells) reads a study's
+configs. The probe end to end: tests/test_cli.py."""
 
 from __future__ import annotations
 
@@ -97,3 +98,28 @@ def test_commands():
         assert config.meta.exploring_starts == (cell == "exploring-starts")
         assert config.meta.domain_randomisation == (cell == "domain-randomisation")
         assert config.meta.model_error_features == (cell == "model-error")
+
+
+def test_config_from_record_round_trips_and_refuses_unknown_fields():
+    """tools.meta_probe rebuilds a study's configs from its config.json record: the
+    record of a config gives that config back (nested configs, tuples); a field the
+    record lacks keeps its default; a field the class lacks is refused."""
+    import dataclasses
+    import json
+
+    import pytest
+
+    from rlmeta.dyna import DynaConfig
+    from rlmeta.meta import MetaConfig
+    from tools.meta_probe import config_from_record
+
+    dyna = DynaConfig.paper("acrobot")
+    record = json.loads(json.dumps(dataclasses.asdict(dyna)))
+    assert config_from_record(DynaConfig, record) == dyna
+    meta = MetaConfig(batch_size=2, exploring_starts=True)
+    old = json.loads(json.dumps(dataclasses.asdict(meta)))
+    del old["exploring_starts"]  # a record written before the field existed
+    assert config_from_record(MetaConfig, old) == dataclasses.replace(meta,
+                                                                     exploring_starts=False)
+    with pytest.raises(ValueError, match="MetaConfig has no field"):
+        config_from_record(MetaConfig, {**old, "nope": 1})
