@@ -4,6 +4,7 @@ learn on its training env and carry over to envs it did not train on?
     python -m experiments.screen --env acrobot            # every stage, resumable
     python -m experiments.screen --env acrobot --stage report
     python -m experiments.screen --env mountaincar --dry-run   # print the commands
+    python -m experiments.screen --env acrobot --runs-dir /work/main/runs  # from a worktree
 
 The design and the selection rule (`RULE`) are fixed here, before the first cell runs,
 and recorded in ``runs/screen-<env>/config.json`` when the screen starts. One factor at a
@@ -76,43 +77,52 @@ RULE = (
 )
 
 
-def screen_dir(env: str) -> str:
-    """``runs/screen-<env>``."""
-    return os.path.join("runs", f"screen-{env}")
+RUNS = "runs"  # where the screen's directories live (--runs-dir)
 
 
-def paper_study(env: str) -> str:
+def screen_dir(env: str, runs: str = RUNS) -> str:
+    """``<runs>/screen-<env>``."""
+    return os.path.join(runs, f"screen-{env}")
+
+
+def paper_study(env: str, runs: str = RUNS) -> str:
     """The paper preset's study of ``env`` (its META is the screen's reference)."""
-    return os.path.join("runs", f"{env}-paper-projection")
+    return os.path.join(runs, f"{env}-paper-projection")
 
 
-def train_command(env: str, cell: str, options: list[str]) -> list[str]:
+def train_probe_dir(env: str, runs: str = RUNS) -> str:
+    """The probe on paper-train that the screen's cells join (``<runs>/probe-<env>-
+    paper-train``, the paper studies' probe)."""
+    return os.path.join(runs, f"probe-{env}-paper-train")
+
+
+def train_command(env: str, cell: str, options: list[str], runs: str = RUNS) -> list[str]:
     """The meta-training of one cell (``python -m experiments.run ...``)."""
     return [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
             "--stage", "train", "--meta-episodes", str(META_EPISODES),
-            "--seed", str(TRAIN_SEED), "--out", os.path.join(screen_dir(env), cell),
+            "--seed", str(TRAIN_SEED), "--out", os.path.join(screen_dir(env, runs), cell),
             "--no-progress", *options]
 
 
-def probe_commands(env: str, cells: list[str]) -> list[list[str]]:
+def probe_commands(env: str, cells: list[str], runs: str = RUNS) -> list[list[str]]:
     """The two probes that score ``cells``: on paper-train, and on the validation envs
     (with the paper study's META)."""
     from tools import meta_probe
 
-    dirs = [os.path.join(screen_dir(env), c) for c in cells]
+    dirs = [os.path.join(screen_dir(env, runs), c) for c in cells]
     probe = [sys.executable, "-m", "tools.meta_probe"]
     return [
         [*probe, *dirs, "--env-preset", "paper-train", "--no-progress",
-         "--out", os.path.join("runs", f"probe-{env}-paper-train")],
-        [*probe, paper_study(env), *dirs, "--env-preset", "paper-train", "--randomised",
-         "--seed", str(meta_probe.VALIDATION_SEED),
+         "--out", train_probe_dir(env, runs)],
+        [*probe, paper_study(env, runs), *dirs, "--env-preset", "paper-train",
+         "--randomised", "--seed", str(meta_probe.VALIDATION_SEED),
          "--params-seed", str(meta_probe.VALIDATION_PARAMS_SEED), "--no-progress",
-         "--out", os.path.join(screen_dir(env), "validation")],
+         "--out", os.path.join(screen_dir(env, runs), "validation")],
     ]
 
 
-def prepare(env: str) -> dict:
-    """Record the screen in ``runs/screen-<env>/config.json`` (the rule, cells, seeds,
+def prepare(env: str, runs: str = RUNS) -> dict:
+    """Record the screen in ``<runs>/screen-<env>/config.json`` (the rule, cells, seeds,
     validation envs) if new; the record."""
     from experiments import checkpoint
     from experiments.resume import git_commit, utc_now
@@ -120,7 +130,7 @@ def prepare(env: str) -> dict:
     from rlmeta.envs.randomisation import ranges
     from tools import meta_probe
 
-    path = os.path.join(screen_dir(env), "config.json")
+    path = os.path.join(screen_dir(env, runs), "config.json")
     if os.path.exists(path):
         with open(path) as f:
             return json.load(f)
@@ -135,7 +145,7 @@ def prepare(env: str) -> dict:
         "probe_seed": meta_probe.PROBE_SEED,
         "git_commit": git_commit(), "created": utc_now(),
     }
-    os.makedirs(screen_dir(env), exist_ok=True)
+    os.makedirs(screen_dir(env, runs), exist_ok=True)
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
     return record
 
@@ -203,13 +213,13 @@ def combination_options(helping: list[str]) -> list[str]:
     return [arg for factor in helping for arg in CELLS[factor]]
 
 
-def report(env: str) -> str:
+def report(env: str, runs: str = RUNS) -> str:
     """screen.md / screen.json from the probes; the markdown."""
     from experiments import checkpoint
 
-    record = prepare(env)
-    train = _scores(os.path.join("runs", f"probe-{env}-paper-train"))
-    validation = _scores(os.path.join(screen_dir(env), "validation"))
+    record = prepare(env, runs)
+    train = _scores(train_probe_dir(env, runs))
+    validation = _scores(os.path.join(screen_dir(env, runs), "validation"))
     result = verdict(env, train, validation)
     fmt = lambda d: f"{d['mean']:+.1f} ± {d['se']:.1f} [{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]"
     ranges = record["validation_envs"]["ranges"]
@@ -236,15 +246,15 @@ def report(env: str) -> str:
               f"Factors that help: {result['helping_factors']}.",
               f"Winner: {result['winner'] if result['winner'] else 'not decided yet'}."]
     text = "\n".join(lines) + "\n"
-    checkpoint.atomic_write_text(os.path.join(screen_dir(env), "screen.md"), text)
-    checkpoint.atomic_write_text(os.path.join(screen_dir(env), "screen.json"),
+    checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.md"), text)
+    checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.json"),
                                  json.dumps({**record, "verdict": result}, indent=2))
     return text
 
 
 def _run(command: list[str], dry_run: bool) -> None:
-    print("$ " + " ".join(command[1:] if command[0] == sys.executable else command),
-          flush=True)
+    shown = ["python", *command[1:]] if command[0] == sys.executable else command
+    print("$ " + " ".join(shown), flush=True)
     if not dry_run:
         subprocess.run(command, check=True)
 
@@ -258,29 +268,32 @@ def main(argv=None) -> int:
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", choices=("acrobot", "mountaincar"), required=True)
     parser.add_argument("--stage", choices=("all", "report"), default="all")
+    parser.add_argument("--runs-dir", default=RUNS,
+                        help="the directory of the studies and probes (default runs; "
+                        "from a pinned worktree: the main checkout's runs/)")
     parser.add_argument("--dry-run", action="store_true",
                         help="print the commands of the stages, run nothing")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    env, runs = args.env, args.runs_dir
     try:
         if not args.dry_run:
-            prepare(args.env)
+            prepare(env, runs)
         if args.stage == "all":
             for cell, options in CELLS.items():
-                _run(train_command(args.env, cell, options), args.dry_run)
-            for command in probe_commands(args.env, list(CELLS)):
+                _run(train_command(env, cell, options, runs), args.dry_run)
+            for command in probe_commands(env, list(CELLS), runs):
                 _run(command, args.dry_run)
             if not args.dry_run:
-                result = verdict(args.env, _scores(os.path.join(
-                    "runs", f"probe-{args.env}-paper-train")),
-                    _scores(os.path.join(screen_dir(args.env), "validation")))
+                result = verdict(env, _scores(train_probe_dir(env, runs)),
+                                 _scores(os.path.join(screen_dir(env, runs), "validation")))
                 if result["needs_combination"]:
-                    _run(train_command(args.env, COMBINATION,
-                                       combination_options(result["helping_factors"])),
+                    _run(train_command(env, COMBINATION,
+                                       combination_options(result["helping_factors"]), runs),
                          False)
-                    for command in probe_commands(args.env, [*CELLS, COMBINATION]):
+                    for command in probe_commands(env, [*CELLS, COMBINATION], runs):
                         _run(command, False)
         if not args.dry_run:
-            print(report(args.env), end="")
+            print(report(env, runs), end="")
     except subprocess.CalledProcessError as e:
         print(f"error: a stage failed (exit {e.returncode}): {' '.join(e.cmd[1:])}",
               file=sys.stderr)

@@ -4,6 +4,8 @@ configs. The probe end to end: tests/test_cli.py."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from experiments import screen
@@ -123,3 +125,42 @@ def test_config_from_record_round_trips_and_refuses_unknown_fields():
                                                                      exploring_starts=False)
     with pytest.raises(ValueError, match="MetaConfig has no field"):
         config_from_record(MetaConfig, {**old, "nope": 1})
+
+
+def test_dry_run_prints_every_stage_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert screen.main(["--env", "mountaincar", "--dry-run"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[3] for line in lines] == ["experiments.run"] * 4 + [
+        "tools.meta_probe"] * 2
+    assert not os.listdir(tmp_path)
+    # From a pinned worktree every directory is under --runs-dir (the main checkout's).
+    assert screen.main(["--env", "acrobot", "--dry-run", "--runs-dir", "/x/runs"]) == 0
+    paths = [t for line in capsys.readouterr().out.splitlines() for t in line.split()
+             if "/" in t]
+    assert paths and all(p.startswith("/x/runs/") for p in paths)
+
+
+def test_report_records_the_rule_first_and_applies_it(tmp_path, monkeypatch):
+    """screen.md from the probes' probe.json files: the rule as recorded when the
+    screen started (config.json, written once), every scored cell, the verdict."""
+    import json
+
+    monkeypatch.chdir(tmp_path)
+    record = screen.prepare("acrobot")
+    assert record["rule"] == screen.RULE and record["screen"]["meta_episodes"] == 500
+    assert set(record["validation_envs"]["ranges"]) >= {"gravity", "link_mass_1"}
+    train, validation = _probes(_per_cell(-140, -140, -140, -140),
+                                _per_cell(-138, -136, -150, -150))
+    for directory, scores in (("runs/probe-acrobot-paper-train", train),
+                              ("runs/screen-acrobot/validation", validation)):
+        os.makedirs(directory, exist_ok=True)
+        with open(os.path.join(directory, "probe.json"), "w") as f:
+            json.dump({"scores": {r: s.tolist() for r, s in scores.items()}}, f)
+    text = screen.report("acrobot")
+    assert screen.RULE in text and "Winner: none." in text
+    assert "| exploring-starts |" in text and "Best schedule on V: K=32." in text
+    with open("runs/screen-acrobot/screen.json") as f:
+        assert json.load(f)["verdict"]["winner"] == "none"
+    # The record is not rewritten: the rule stays as it was when the screen started.
+    assert screen.prepare("acrobot")["created"] == record["created"]
