@@ -128,7 +128,7 @@ def train(config, out):
     if randomised:
         from rlmeta.envs import randomise
 
-        play = _jitted_per_run_play(trainer)
+        play = jax.jit(trainer.play_per_run_params)  # training only: compiled once here
         params_root = jax.random.PRNGKey(config.seed + RANDOMISATION_SEED_OFFSET)
     b = config.meta.batch_size
     num_batches = config.meta_episodes // b
@@ -161,18 +161,6 @@ def train(config, out):
                         f"score {np.mean(episodes.score):.1f}, "
                         f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
                         f"{time.time() - t0:.0f}s")
-
-
-# id(trainer) -> (trainer, jitted play_per_run_params), like `_BUILT` for `play`.
-_PER_RUN_PLAY: dict = {}
-
-
-def _jitted_per_run_play(trainer):
-    """``jax.jit(trainer.play_per_run_params)``, compiled once per trainer."""
-    cached = _PER_RUN_PLAY.get(id(trainer))
-    if cached is None or cached[0] is not trainer:
-        cached = _PER_RUN_PLAY[id(trainer)] = (trainer, jax.jit(trainer.play_per_run_params))
-    return cached[1]
 
 
 def _randomised_params(env_name, base, batch) -> dict:
