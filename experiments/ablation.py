@@ -230,10 +230,9 @@ def run_cells(config: AblationConfig, out: str) -> None:
 def main(argv=None) -> int:
     """The CLI: parse, lock and record the output directory, run the cells, report."""
     from experiments.checkpoint import CheckpointError
-    from experiments.cli_parsing import error_text, interrupted
+    from experiments.cli_parsing import error_text, run_stages
     from experiments.lock import StudyLock
     from experiments.output import check_output_path
-    from experiments.study import DivergedError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -244,7 +243,8 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {error_text(e)}", file=sys.stderr)
         return 2
-    try:
+
+    def stages():
         prepare(config, out)
         if config.stage in ("all", "run"):
             run_cells(config, out)
@@ -256,17 +256,11 @@ def main(argv=None) -> int:
                 raise CheckpointError(f"{len(left)} cells are not finished ({left[0]}, ...): "
                                       "run --stage run first")
             print(ablation_report.write_all(config, out, load_results(out)), end="")
-    except ValueError as e:
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return 2
-    except (CheckpointError, DivergedError, OSError) as e:
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        return interrupted()
+
+    try:
+        return run_stages(stages)
     finally:
         lock.release()
-    return 0
 
 
 if __name__ == "__main__":

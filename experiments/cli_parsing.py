@@ -205,3 +205,27 @@ def error_text(e: BaseException) -> str:
     if isinstance(e, OSError) and e.filename and e.filename not in text:
         text = f"{e.filename}: {text}"
     return " ".join(text.split())
+
+
+def run_stages(stages, *, bad_input: int = 2) -> int:
+    """Run a CLI's stages, ``stages()``, and return its exit status: 0 when they finish;
+    after one error line on stderr, ``bad_input`` for a ValueError (input found bad only
+    while running) and 3 for an untrusted checkpoint, a diverged run or the disk
+    (CheckpointError, DivergedError, OSError); `INTERRUPTED` for Ctrl-C. The caller
+    releases what it holds (its lock) in its own ``finally``."""
+    import sys
+
+    from experiments.checkpoint import CheckpointError
+    from experiments.study import DivergedError
+
+    try:
+        stages()
+    except ValueError as e:
+        print(f"error: {error_text(e)}", file=sys.stderr)
+        return bad_input
+    except (CheckpointError, DivergedError, OSError) as e:
+        print(f"error: {error_text(e)}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        return interrupted()
+    return 0

@@ -37,8 +37,8 @@ from rlmeta.parallel import host_device_flag
 
 host_device_flag()
 
-from experiments.cli_parsing import (Rejected, cli, error_text, interrupted,  # noqa: E402
-                                     prescan, qualify)
+from experiments.cli_parsing import (Rejected, cli, error_text, prescan, qualify,  # noqa: E402
+                                     run_stages)
 from experiments.output import (check_comparison, output_dir, prepare_output,  # noqa: E402
                                 take_lock)
 from experiments.presets import preset_config  # noqa: E402
@@ -131,22 +131,17 @@ def _run(config: StudyConfig, locks: list) -> int:
         print(f"error: {error}", file=sys.stderr)
         return code
     from experiments import study
-    from experiments.study import DivergedError
 
-    try:
+    def stages():
         if config.stage in ("all", "train") and "META" in config.approaches:
             study.train(config, out)
         if config.stage in ("all", "evaluate"):
             study.evaluate(config, out)
         if config.stage in ("all", "report") and config.process_id == 0:
             study.report(config, out)
-    except (CheckpointError, DivergedError, OSError) as e:
-        # An untrusted checkpoint, a diverged run, no space left, ...
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        return interrupted()
-    return 0
+
+    # An untrusted checkpoint, a diverged run, no space left, ...: one line, exit 3.
+    return run_stages(stages, bad_input=3)
 
 
 if __name__ == "__main__":

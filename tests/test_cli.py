@@ -97,22 +97,20 @@ RESULTS = ["config.json", "train/checkpoint.msgpack", "train/checkpoint.msgpack.
            "results.json", "results.md", "runs.csv", "phases.csv"]
 
 
-@pytest.mark.parametrize("train_damage, eval_damage",
-                         [(flip_byte, truncate), (truncate, flip_byte)],
-                         ids=["flipped-train-truncated-eval", "truncated-train-flipped-eval"])
-def test_damaged_latest_checkpoints_fall_back_one_batch(run_env, smoke_acrobot, tmp_path,
-                                                        train_damage, eval_damage):
-    """The finished smoke study with the latest checkpoint of both stages damaged:
-    ``--stage status`` says which fallback a resume would make and changes nothing; the
-    study's command falls back to each ``.prev`` (one warning line each), keeps the bad
-    files as ``.corrupt-<UTC time>``, redoes the last meta-batch and META's evaluation
-    batch, and ends with the uninterrupted study's results, bit for bit."""
+def test_damaged_latest_checkpoints_fall_back_one_batch(run_env, smoke_acrobot, tmp_path):
+    """The finished smoke study with the latest checkpoint of both stages damaged (a
+    flipped byte in train's, evaluate's truncated): ``--stage status`` says which fallback
+    a resume would make and changes nothing; the study's command falls back to each
+    ``.prev`` (one warning line each), keeps the bad files as ``.corrupt-<UTC time>``,
+    redoes the last meta-batch and META's evaluation batch, and ends with the
+    uninterrupted study's results, bit for bit. (Each kind of damage on its own, and
+    where it is caught, is tested in test_checkpoint.py without compiling a study.)"""
     out = str(tmp_path / "damaged")
     shutil.copytree(smoke_acrobot, out)
     paths = {stage: os.path.join(out, stage, "checkpoint.msgpack")
              for stage in ("train", "evaluate")}
-    train_damage(paths["train"])
-    eval_damage(paths["evaluate"])
+    flip_byte(paths["train"])
+    truncate(paths["evaluate"])
     damaged = snapshot(out)
     status = cli(["--out", out, "--stage", "status"], run_env, timeout=120)
     assert status.returncode == 0, status.stderr

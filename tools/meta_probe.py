@@ -382,10 +382,8 @@ def parse(argv):
 
 def main(argv=None) -> int:
     """The CLI: check the studies and the probe directory, compute, report."""
-    from experiments.checkpoint import CheckpointError
-    from experiments.cli_parsing import interrupted
+    from experiments.cli_parsing import error_text, run_stages
     from experiments.lock import StudyLock
-    from experiments.study import DivergedError
 
     args = parse(sys.argv[1:] if argv is None else argv)
     try:
@@ -401,21 +399,19 @@ def main(argv=None) -> int:
         prepare(args, studies, out)
         lock = StudyLock(out).acquire()
     except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {error_text(e)}", file=sys.stderr)
         return 2
-    try:
+
+    def stages():
         if args.stage in ("all", "run"):
             compute(args, studies, out)
         if args.stage in ("all", "report"):
             print(report(out), end="")
-    except (ValueError, CheckpointError, DivergedError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        return interrupted()
+
+    try:  # a ValueError now is a resumed probe that does not match: exit 3, as a checkpoint
+        return run_stages(stages, bad_input=3)
     finally:
         lock.release()
-    return 0
 
 
 if __name__ == "__main__":
