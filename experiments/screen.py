@@ -96,6 +96,12 @@ def train_probe_dir(env: str, runs: str = RUNS) -> str:
     return os.path.join(runs, f"probe-{env}-paper-train")
 
 
+def validation_probe_dir(env: str, runs: str = RUNS) -> str:
+    """The probe of the cells (and the paper study's META) on the validation envs
+    (``<runs>/screen-<env>/validation``)."""
+    return os.path.join(screen_dir(env, runs), "validation")
+
+
 def train_command(env: str, cell: str, options: list[str], runs: str = RUNS) -> list[str]:
     """The meta-training of one cell (``python -m experiments.run ...``)."""
     return [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
@@ -117,7 +123,7 @@ def probe_commands(env: str, cells: list[str], runs: str = RUNS) -> list[list[st
         [*probe, paper_study(env, runs), *dirs, "--env-preset", "paper-train",
          "--randomised", "--seed", str(meta_probe.VALIDATION_SEED),
          "--params-seed", str(meta_probe.VALIDATION_PARAMS_SEED), "--no-progress",
-         "--out", os.path.join(screen_dir(env, runs), "validation")],
+         "--out", validation_probe_dir(env, runs)],
     ]
 
 
@@ -157,6 +163,12 @@ def _scores(probe_dir: str) -> dict:
         return {}
     with open(path) as f:
         return {r: np.asarray(s, np.float64) for r, s in json.load(f)["scores"].items()}
+
+
+def current_verdict(env: str, runs: str = RUNS) -> dict:
+    """`verdict` on the probes' finished rows as they are now."""
+    return verdict(env, _scores(train_probe_dir(env, runs)),
+                   _scores(validation_probe_dir(env, runs)))
 
 
 def verdict(env: str, train_scores: dict, validation_scores: dict) -> dict:
@@ -218,9 +230,7 @@ def report(env: str, runs: str = RUNS) -> str:
     from experiments import checkpoint
 
     record = prepare(env, runs)
-    train = _scores(train_probe_dir(env, runs))
-    validation = _scores(os.path.join(screen_dir(env, runs), "validation"))
-    result = verdict(env, train, validation)
+    result = current_verdict(env, runs)
     fmt = lambda d: f"{d['mean']:+.1f} ± {d['se']:.1f} [{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]"
     ranges = record["validation_envs"]["ranges"]
     lines = [f"# Metareasoner screen: {env}", "", f"Started {record['created']} at commit "
@@ -284,8 +294,7 @@ def main(argv=None) -> int:
             for command in probe_commands(env, list(CELLS), runs):
                 _run(command, args.dry_run)
             if not args.dry_run:
-                result = verdict(env, _scores(train_probe_dir(env, runs)),
-                                 _scores(os.path.join(screen_dir(env, runs), "validation")))
+                result = current_verdict(env, runs)
                 if result["needs_combination"]:
                     _run(train_command(env, COMBINATION,
                                        combination_options(result["helping_factors"]), runs),
