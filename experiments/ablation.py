@@ -185,7 +185,7 @@ def run_cells(config: AblationConfig, out: str) -> None:
     from tqdm import tqdm
 
     from experiments import checkpoint
-    from experiments.study import _append, _stats_dict, check_finite
+    from experiments.records import append_batch, check_finite, dataclass_fields
     from rlmeta.dyna import make_dyna
     from rlmeta.envs import make
     from rlmeta.parallel import batch_mesh, shard_runs, to_host
@@ -216,9 +216,9 @@ def run_cells(config: AblationConfig, out: str) -> None:
                 keys = jax.random.split(jax.random.fold_in(root, j), b)
                 stats, plans, score = to_host(run(keys, params, ks)[1:])
                 new = {"score": score, "rollout_lengths": plans.rollout_length,
-                       **_stats_dict(stats), **_stats_dict(plans, "plan.")}
+                       **dataclass_fields(stats), **dataclass_fields(plans, "plan.")}
                 check_finite(new, f"{name} batch {j + 1}")
-                records = _append(records, new)
+                records = append_batch(records, new)
                 results[name] = records
                 checkpoint.save(os.path.join(out, CKPT), {"results": results})
                 bar.update(b)

@@ -216,7 +216,7 @@ def run_stages(stages, *, bad_input: int = 2) -> int:
     import sys
 
     from experiments.checkpoint import CheckpointError
-    from experiments.study import DivergedError
+    from experiments.records import DivergedError
 
     try:
         stages()

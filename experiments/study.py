@@ -24,6 +24,8 @@ from tqdm import tqdm
 
 from experiments import checkpoint
 from experiments.checkpoint import CheckpointError
+from experiments.records import (append_batch, check_finite, dataclass_fields,
+                                 randomised_params)
 from rlmeta import schedules
 from rlmeta.dyna import make_dyna
 from rlmeta.meta import make_meta_trainer
@@ -61,14 +63,6 @@ def _setup(config, split, batch_size):
     return env, params, dyna, trainer, mesh, play
 
 
-def _append(records, new):
-    """Concatenate dicts of arrays along axis 0."""
-    new = {k: np.asarray(v) for k, v in new.items()}
-    if not records:
-        return new
-    return {k: np.concatenate([np.asarray(records[k]), new[k]]) for k in new}
-
-
 def _save(path, tree):
     if is_main_process():
         checkpoint.save(path, tree)
@@ -77,32 +71,6 @@ def _save(path, tree):
 def _write(bar, line):
     if is_main_process():
         bar.write(line)
-
-
-def _stats_dict(stats, prefix="stats."):
-    return {prefix + f: np.asarray(getattr(stats, f)) for f in stats.__dataclass_fields__}
-
-
-class DivergedError(RuntimeError):
-    """A batch produced a non-finite loss, parameter, statistic or score."""
-
-
-def check_finite(records: dict, where: str) -> None:
-    """Raise `DivergedError` naming the first run and phase of a batch's ``records`` (from
-    `_stats_dict`, ``[B]`` or ``[B, phases]`` arrays) whose ``stats.finite`` flag is off
-    or whose score is not finite. Called before the batch is saved, so the checkpoint
-    keeps the last good batch."""
-    finite = np.asarray(records["stats.finite"], bool)  # [B, phases]
-    bad = np.argwhere(~finite)
-    if len(bad):
-        run, phase = bad[0]
-        raise DivergedError(f"{where}: run {run} diverged in phase {phase + 1} (a non-finite "
-                            "loss, parameter or statistic); nothing of this batch was saved")
-    score = np.asarray(records["score"], np.float64)
-    if not np.all(np.isfinite(score)):
-        run = int(np.argmax(~np.isfinite(score)))
-        raise DivergedError(f"{where}: run {run} has a non-finite final score; nothing of "
-                            "this batch was saved")
 
 
 def load_train(config, out, trainer):
@@ -149,11 +117,12 @@ def train(config, out):
             new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
                    "actions": episodes.actions, "rewards": episodes.rewards,
                    "epsilon": np.full((b,), epsilon, np.float32),
-                   **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan."),
-                   **(_randomised_params(config.env, params, run_params) if randomised
+                   **dataclass_fields(episodes.stats),
+                   **dataclass_fields(episodes.plans, "plan."),
+                   **(randomised_params(config.env, params, run_params) if randomised
                       else {})}
             check_finite(new, f"meta-training batch {j + 1}")
-            records = _append(records, new)
+            records = append_batch(records, new)
             _save(os.path.join(out, TRAIN_CKPT),
                   {"meta": meta, "next_batch": j + 1, "records": records})
             bar.update(b)
@@ -161,14 +130,6 @@ def train(config, out):
                         f"score {np.mean(episodes.score):.1f}, "
                         f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
                         f"{time.time() - t0:.0f}s")
-
-
-def _randomised_params(env_name, base, batch) -> dict:
-    """``{"env_params.<field>": [B]}`` for each randomised field of a batch of params."""
-    from rlmeta.envs.randomisation import ranges
-
-    return {f"env_params.{name}": np.asarray(getattr(batch, name))
-            for name in ranges(env_name, base)}
 
 
 def _heuristic_runner(dyna, mesh):
@@ -204,7 +165,8 @@ def evaluate(config, out):
                         frozen = meta
                     episodes = to_host(play(frozen, keys, params, 0.0, False)[1])
                     new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
-                           **_stats_dict(episodes.stats), **_stats_dict(episodes.plans, "plan.")}
+                           **dataclass_fields(episodes.stats),
+                           **dataclass_fields(episodes.plans, "plan.")}
                 else:
                     run_heuristic = run_heuristic or _heuristic_runner(dyna, mesh)
                     ks = schedules.rollout_lengths(approach, config.dyna.num_phases,
@@ -212,9 +174,9 @@ def evaluate(config, out):
                     stats, plans, score = to_host(run_heuristic(keys, params, ks)[1:])
                     # The K each run used (the planning's record, after the cap).
                     new = {"score": score, "rollout_lengths": plans.rollout_length,
-                           **_stats_dict(stats), **_stats_dict(plans, "plan.")}
+                           **dataclass_fields(stats), **dataclass_fields(plans, "plan.")}
                 check_finite(new, f"{approach} evaluation batch {j + 1}")
-                records = _append(records, new)
+                records = append_batch(records, new)
                 done[approach] = records
                 _save(path, {"results": done})
                 bar.update(b)

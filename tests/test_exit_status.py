@@ -10,7 +10,7 @@ import pytest
 
 from experiments.checkpoint import CheckpointError
 from experiments.cli_parsing import INTERRUPTED, run_stages
-from experiments.study import DivergedError
+from experiments.records import DivergedError
 
 
 def _raising(error):

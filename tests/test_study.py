@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import os
 
+import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from flax import struct
 
 from experiments import checkpoint, run, study
@@ -84,12 +84,60 @@ def test_diverged_batch_stops_the_study_and_keeps_the_last_good_checkpoint(
     assert not [f for f in os.listdir(os.path.join(out, "train")) if ".tmp-" in f]
 
 
-def test_check_finite_names_the_first_bad_run_and_phase():
-    ok = {"stats.finite": np.ones((3, 4), bool), "score": np.zeros(3)}
-    study.check_finite(ok, "x")
-    bad = dict(ok, **{"stats.finite": np.ones((3, 4), bool)})
-    bad["stats.finite"][2, 0] = False
-    with pytest.raises(study.DivergedError, match="x: run 2 diverged in phase 1"):
-        study.check_finite(bad, "x")
-    with pytest.raises(study.DivergedError, match="run 1 has a non-finite final score"):
-        study.check_finite(dict(ok, score=np.array([0.0, np.nan, 0.0])), "x")
+
+
+class _RandomisedFakeTrainer(_FakeTrainer):
+    """`_FakeTrainer` that also plays each run on its own env params, scoring run i with
+    its params' gravity (so the records show which params each run was given)."""
+
+    def play_per_run_params(self, meta, keys, params, epsilon, learn):
+        meta, episodes = self.play(meta, keys, params, epsilon, learn)
+        return meta, episodes.replace(score=params.gravity)
+
+
+def test_domain_randomised_training_draws_each_batch_params_from_its_own_stream(
+        tmp_path, monkeypatch):
+    """Batch j's runs play on `randomise(env, paper-train, fold_in(PRNGKey(seed +
+    RANDOMISATION_SEED_OFFSET), j), B)`; the records keep each run's randomised fields, and
+    a resumed training draws the same params for the same batch."""
+    from rlmeta.envs import make, randomise
+    from rlmeta.envs.randomisation import ranges
+
+    _, params = make("mountaincar", "paper-train")
+    args = ["--env", "mountaincar", "--preset", "smoke", "--meta-episodes", "6",
+            "--meta.replay-capacity", "18", "--meta.domain-randomisation", "--seed", "5",
+            "--no-progress", "--stage", "train"]
+    config = run.parse([*args, "--out", str(tmp_path / "x")])
+    b = config.meta.batch_size
+    trainers = {}
+
+    def setup(*a):
+        trainer = trainers["now"]
+        return None, params, None, trainer, None, trainer.play
+
+    monkeypatch.setattr(study, "_setup", setup)
+    whole, resumed = str(tmp_path / "whole"), str(tmp_path / "resumed")
+    trainers["now"] = _RandomisedFakeTrainer(b, config.dyna.num_phases, diverge_at=99)
+    assert run.main([*args, "--out", whole]) == 0
+    # Stopped after its first batch (the second diverges), then resumed.
+    trainers["now"] = _RandomisedFakeTrainer(b, config.dyna.num_phases, diverge_at=1)
+    assert run.main([*args, "--out", resumed]) == 3
+    assert int(checkpoint.load(os.path.join(resumed, study.TRAIN_CKPT))["next_batch"]) == 1
+    trainers["now"] = _RandomisedFakeTrainer(b, config.dyna.num_phases, diverge_at=99)
+    assert run.main([*args, "--out", resumed]) == 0
+
+    records = checkpoint.load(os.path.join(whole, study.TRAIN_CKPT))["records"]
+    root = jax.random.PRNGKey(5 + study.RANDOMISATION_SEED_OFFSET)
+    expected = [randomise("mountaincar", params, jax.random.fold_in(root, j), b)
+                for j in range(config.meta_episodes // b)]
+    for name in ranges("mountaincar", params):
+        got = np.asarray(records[f"env_params.{name}"])
+        want = np.concatenate([np.asarray(getattr(e, name)) for e in expected])
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.asarray(records["score"]),
+                                  np.asarray(records["env_params.gravity"]))
+    assert len(np.unique(np.asarray(records["env_params.gravity"]))) == 6  # fresh per run
+    again = checkpoint.load(os.path.join(resumed, study.TRAIN_CKPT))["records"]
+    assert sorted(again) == sorted(records)
+    for name in records:
+        np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(records[name]))

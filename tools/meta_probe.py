@@ -153,7 +153,7 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
     import jax
     from tqdm import tqdm
 
-    from experiments.study import _append, _randomised_params, _stats_dict, check_finite
+    from experiments.records import append_batch, check_finite, dataclass_fields, randomised_params
     from rlmeta import schedules
     from rlmeta.dyna import make_dyna
     from rlmeta.envs import make, override, randomise
@@ -220,11 +220,11 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
                 else:
                     stats, plans, score = to_host(run_schedule(keys, batch_params(j), ks)[1:])
                 new = {"score": score, "rollout_lengths": plans.rollout_length,
-                       **_stats_dict(stats), **_stats_dict(plans, "plan."),
-                       **(_randomised_params(first.env, params, batch_params(j))
+                       **dataclass_fields(stats), **dataclass_fields(plans, "plan."),
+                       **(randomised_params(first.env, params, batch_params(j))
                           if args.randomised else {})}
                 check_finite(new, f"{row} batch {j + 1}")
-                records = _append(records, new)
+                records = append_batch(records, new)
                 results[row] = records
                 checkpoint.save(path, {"results": results})
                 _note_row(out, row, study if row.startswith("META ") else None)
