@@ -256,6 +256,45 @@ def comparison(before: dict, after: dict, approaches, paired: bool = False) -> d
     return rows
 
 
+def meta_against_before(before: dict, after: dict) -> dict:
+    """``after``'s META against every approach that ``before`` scored (its META too),
+    paired run by run: ``{"meta": [mean, SE] of after's META, "approaches": {approach:
+    {"before": [mean, SE], "paired": after's META minus it}}}``; {} unless ``after``
+    scored META. Only meaningful when the two evaluations used the same seeds
+    (`experiments.study.evaluation_seeds_match`): a study that computes only META (a new
+    metareasoner) then reads Table 1 against another study's heuristic rows, which at one
+    commit are the very runs it would have computed."""
+    from experiments.study_config import APPROACHES
+
+    if "META" not in after:
+        return {}
+    meta = after["META"]["score"]
+    order = sorted(before, key=lambda a: (APPROACHES.index(a) if a in APPROACHES
+                                          else len(APPROACHES), a))  # Table 1's order
+    return {"meta": list(mean_se(meta)),
+            "approaches": {a: {"before": list(mean_se(before[a]["score"])),
+                               "paired": paired_difference(meta, before[a]["score"])}
+                           for a in order}}
+
+
+def meta_against_before_markdown(against: dict, before_name: str, after_name: str) -> str:
+    """`meta_against_before` as Table 1 with ``after_name``'s META in a row of its own:
+    every approach of ``before_name``, its score and the new META minus it; "" for {}."""
+    if not against:
+        return ""
+    m, se = against["meta"]
+    text = (f"Table 1 with the META of `{after_name}` ({m:.1f} ± {se:.1f}) against every "
+            f"approach of `{before_name}`, on the same evaluation seeds: that META minus "
+            f"each, paired {_PAIRED_STATISTICS}.\n\n"
+            f"| approach of `{before_name}` | score | META of `{after_name}` minus it | n |\n"
+            "|---|---|---|---|\n")
+    for a, r in against["approaches"].items():
+        p = r["paired"]
+        text += (f"| {a} | {r['before'][0]:.1f} ± {r['before'][1]:.1f} | {p['mean']:+.1f} "
+                 f"± {p['se']:.1f} [{p['ci95'][0]:+.1f}, {p['ci95'][1]:+.1f}] | {p['n']} |\n")
+    return text
+
+
 def comparison_markdown(rows: dict, before_name: str, after_name: str) -> str:
     """`comparison` as a markdown table (before = ``before_name``, after = ``after_name``),
     with the paired difference's column where `comparison` paired the runs."""

@@ -127,6 +127,32 @@ def probe_commands(env: str, cells: list[str], runs: str = RUNS) -> list[list[st
     ]
 
 
+def winner_dir(env: str, cell: str, runs: str = RUNS) -> str:
+    """The winner's full study: ``<runs>/<env>-meta-<cell>``."""
+    return os.path.join(runs, f"{env}-meta-{cell}")
+
+
+def cell_options(cell: str, helping: list[str] | None) -> list[str]:
+    """The study options of ``cell`` (the combination's from the ``helping`` factors)."""
+    return combination_options(helping or []) if cell == COMBINATION else CELLS[cell]
+
+
+def winner_commands(env: str, cell: str, helping: list[str] | None,
+                    runs: str = RUNS) -> list[list[str]]:
+    """The winner's study at the paper's scale, and its report against the paper study.
+
+    Only META is computed: 2000 meta-episodes at meta-training seed 0 (the paper study's),
+    then scored with the paper study's evaluation seeds (seed 0, its 100 runs in batches
+    of 50: every default), so that the paper study's heuristic rows are the very runs
+    this study would compute; ``--compare-to`` then pairs the new META with each of them
+    (`experiments.report.meta_against_before`). Run from a worktree pinned at one commit,
+    ``runs`` the main checkout's (docs/studies.md)."""
+    study = [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
+             *cell_options(cell, helping), "--out", winner_dir(env, cell, runs)]
+    return [[*study, "--no-progress"],
+            [*study, "--stage", "report", "--compare-to", paper_study(env, runs)]]
+
+
 def prepare(env: str, runs: str = RUNS) -> dict:
     """Record the screen in ``<runs>/screen-<env>/config.json`` (the rule, cells, seeds,
     validation envs) if new; the record."""
@@ -255,6 +281,13 @@ def report(env: str, runs: str = RUNS) -> str:
     lines += ["", f"Cells not scored yet: {', '.join(result['missing']) or 'none'}.",
               f"Factors that help: {result['helping_factors']}.",
               f"Winner: {result['winner'] if result['winner'] else 'not decided yet'}."]
+    if result["winner"] not in (None, "none"):
+        shown = lambda c: " ".join(["python", *c[1:]])
+        lines += ["", "The winner's study (2000 meta-episodes, META only, the paper study's "
+                  "evaluation seeds), from a worktree pinned at one commit, then its report "
+                  "against the paper study:", "", "```bash",
+                  *map(shown, winner_commands(env, result["winner"],
+                                              result["helping_factors"], runs)), "```"]
     text = "\n".join(lines) + "\n"
     checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.md"), text)
     checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.json"),

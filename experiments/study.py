@@ -215,7 +215,9 @@ def report(config, out):
         schedules = {"before": reporting.schedule(other), "after": reporting.schedule(results)}
         blocks = {side: reporting.meta_training_blocks(records) if records else None
                   for side, records in (("before", other_records), ("after", train_records))}
-        for part in (reporting.schedule_comparison_markdown(schedules["before"],
+        against = reporting.meta_against_before(other, results) if paired else {}
+        for part in (reporting.meta_against_before_markdown(against, config.compare_to, out),
+                     reporting.schedule_comparison_markdown(schedules["before"],
                                                             schedules["after"]),
                      reporting.meta_training_comparison_markdown(blocks["before"],
                                                                  blocks["after"])):
@@ -224,7 +226,8 @@ def report(config, out):
         checkpoint.atomic_write_text(os.path.join(out, "comparison.md"), text)
         checkpoint.atomic_write_text(os.path.join(out, "comparison.json"), json.dumps(
             {"before": config.compare_to, "after": out, "approaches": rows,
-             "meta_schedule": schedules, "meta_training_blocks": blocks}, indent=2))
+             "meta_against_before": against, "meta_schedule": schedules,
+             "meta_training_blocks": blocks}, indent=2))
         print(text, end="")
 
 

@@ -233,7 +233,15 @@ def test_no_space_while_reporting_exit_3_then_report_alone_finishes(smoke_acrobo
     assert {f for f in written if f.startswith("figures")} == {
         f for f in snapshot(smoke_acrobot) if f.startswith("figures")}
     assert "after - before" in written["comparison.md"].decode()
-    assert json.loads(written["comparison.json"])["before"] == smoke_acrobot
+    compared = json.loads(written["comparison.json"])
+    assert compared["before"] == smoke_acrobot
+    # The same seeds: the study's META against each of the other's approaches, paired
+    # (here itself: META minus its own runs is exactly 0).
+    assert set(compared["meta_against_before"]["approaches"]) == {
+        "K=0", "K=16", "K=32", "DEC", "INC", "INC-DEC", "META"}
+    same = compared["meta_against_before"]["approaches"]["META"]["paired"]
+    assert same["mean"] == same["se"] == 0.0
+    assert "Table 1 with the META of" in written["comparison.md"].decode()
 
 
 def _probe(args, env):

@@ -94,6 +94,31 @@ def test_paired_comparison_of_two_studies():
            "+10.0 ± 0.0 [+10.0, +10.0] (n = 3) |" in text
 
 
+def test_new_meta_against_every_approach_of_another_study():
+    """A META-only study reads Table 1 against the other study's rows: its META minus each
+    of them, paired run by run (closed form: constant shifts have SE 0)."""
+    before = {"META": {"score": np.array([-130.0, -120.0, -110.0])},  # a checkpoint's order
+              "K=0": {"score": np.array([-200.0, -100.0, -150.0])},
+              "INC-DEC": {"score": np.array([-120.0, -110.0, -100.0])}}
+    after = {"META": {"score": np.array([-110.0, -100.0, -90.0])}}
+    against = report.meta_against_before(before, after)
+    assert list(against["approaches"]) == ["K=0", "INC-DEC", "META"]
+    np.testing.assert_allclose(against["meta"], [-100.0, 10.0 / np.sqrt(3)])
+    inc_dec = against["approaches"]["INC-DEC"]
+    np.testing.assert_allclose(inc_dec["before"], [-110.0, 10.0 / np.sqrt(3)])
+    assert inc_dec["paired"]["n"] == 3 and inc_dec["paired"]["se"] == 0.0
+    np.testing.assert_allclose([inc_dec["paired"]["mean"], *inc_dec["paired"]["ci95"]], 10.0)
+    k0 = against["approaches"]["K=0"]["paired"]  # differences +90, +0, +60
+    np.testing.assert_allclose([k0["mean"], k0["se"]], [50.0, np.std([90, 0, 60], ddof=1)
+                                                        / np.sqrt(3)])
+    text = report.meta_against_before_markdown(against, "runs/a", "runs/b")
+    assert "META of `runs/b` (-100.0 ± 5.8)" in text
+    assert "| INC-DEC | -110.0 ± 5.8 | +10.0 ± 0.0 [+10.0, +10.0] | 3 |" in text
+    assert "| META | -120.0 ± 5.8 | +20.0 ± 0.0 [+20.0, +20.0] | 3 |" in text
+    assert report.meta_against_before(before, {"K=0": before["K=0"]}) == {}
+    assert report.meta_against_before_markdown({}, "runs/a", "runs/b") == ""
+
+
 def test_evaluation_seeds_match():
     """Env, test env params, master seed and evaluation batch size decide run i's seed;
     the meta-training options, the approaches and the model do not."""

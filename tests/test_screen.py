@@ -162,5 +162,46 @@ def test_report_records_the_rule_first_and_applies_it(tmp_path, monkeypatch):
     assert "| exploring-starts |" in text and "Best schedule on V: K=32." in text
     with open("runs/screen-acrobot/screen.json") as f:
         assert json.load(f)["verdict"]["winner"] == "none"
+    assert "experiments.run" not in text  # no winner: no winner's study
     # The record is not rewritten: the rule stays as it was when the screen started.
     assert screen.prepare("acrobot")["created"] == record["created"]
+    # With a winner the report gives its study's two commands.
+    train, validation = _probes(_per_cell(-140, -135, -150, -140),
+                                _per_cell(-138, -125, -150, -150))
+    for directory, scores in (("runs/probe-acrobot-paper-train", train),
+                              ("runs/screen-acrobot/validation", validation)):
+        with open(os.path.join(directory, "probe.json"), "w") as f:
+            json.dump({"scores": {r: s.tolist() for r, s in scores.items()}}, f)
+    text = screen.report("acrobot")
+    assert "Winner: exploring-starts." in text
+    assert ("python -m experiments.run --env acrobot --approaches META "
+            "--meta.exploring-starts --out runs/acrobot-meta-exploring-starts --stage report "
+            "--compare-to runs/acrobot-paper-projection") in text
+
+
+def test_winner_study_scores_meta_on_the_paper_study_evaluation_seeds():
+    """The winner's command is the paper's study with the cell's options and META alone:
+    the same evaluation seeds as the paper study (so its heuristic rows pair with the new
+    META), meta-trained at the paper study's scale and seed."""
+    import json
+
+    from experiments.run import parse
+    from experiments.study import evaluation_seeds_match
+    from experiments.study_config import identity
+
+    for env in ("acrobot", "mountaincar"):
+        with open(os.path.join("runs", f"{env}-paper-projection", "config.json")) as f:
+            paper = json.load(f)["study"]
+        helping = ["exploring-starts", "model-error"]
+        for cell in [*screen.FACTORS, COMBINATION]:
+            study, report = screen.winner_commands(env, cell, helping)
+            assert study[1:3] == ["-m", "experiments.run"] and report[-2:] == [
+                "--compare-to", f"runs/{env}-paper-projection"]
+            config = parse(study[3:])
+            assert config.approaches == ("META",) and config.out == f"runs/{env}-meta-{cell}"
+            assert evaluation_seeds_match(paper, identity(config)), (env, cell)
+            for field in ("seed", "meta_episodes", "eval_runs"):
+                assert identity(config)[field] == paper[field], field
+            assert config.meta.exploring_starts == (cell in ("exploring-starts", COMBINATION))
+            assert config.meta.model_error_features == (cell in ("model-error", COMBINATION))
+            assert config.meta.domain_randomisation == (cell == "domain-randomisation")
