@@ -3,6 +3,7 @@ learn on its training env and carry over to envs it did not train on?
 
     python -m experiments.screen --env acrobot            # every stage, resumable
     python -m experiments.screen --env acrobot --stage report
+    python -m experiments.screen --env acrobot --stage status     # how far (read-only)
     python -m experiments.screen --env mountaincar --dry-run   # print the commands
     python -m experiments.screen --env acrobot --runs-dir /work/main/runs  # from a worktree
 
@@ -295,6 +296,58 @@ def report(env: str, runs: str = RUNS) -> str:
     return text
 
 
+def status(env: str, runs: str = RUNS) -> str:
+    """How far the screen is, read-only (safe while it runs; nothing is written): when it
+    started, each cell's meta-training (`experiments.study.status`), each probe's rows
+    finished, and the rule's verdict on the rows as they are."""
+    from experiments import checkpoint
+    from experiments.study import status as study_status
+    from tools.meta_probe import CKPT, RANDOM, SCHEDULES
+
+    path = os.path.join(screen_dir(env, runs), "config.json")
+    if not os.path.exists(path):
+        return f"{screen_dir(env, runs)}: not started (no config.json)"
+    with open(path) as f:
+        record = json.load(f)
+    lines = [f"{screen_dir(env, runs)}: {env} screen, started {record['created']} at commit "
+             f"{record['git_commit']}"]
+    for cell in [*CELLS, COMBINATION]:
+        directory = os.path.join(screen_dir(env, runs), cell)
+        if not os.path.exists(os.path.join(directory, "config.json")):
+            lines.append(f"cell {cell}: not started" + (
+                " (trained only if two or more factors help)" if cell == COMBINATION else ""))
+            continue
+        # The cells are meta-trained only: their evaluate and report lines say nothing.
+        train = [line for line in study_status(directory).splitlines()[1:]
+                 if not line.startswith(("evaluate ", "report:"))]
+        lines += [f"cell {cell}: {train[0]}", *train[1:]]
+    trained = list(CELLS) + (
+        [COMBINATION] if os.path.exists(os.path.join(screen_dir(env, runs), COMBINATION))
+        else [])
+    cells = [f"META {c}" for c in trained]
+    paper = f"META {os.path.basename(paper_study(env, runs))}"
+    for name, directory, expected in (
+            ("paper-train", train_probe_dir(env, runs), cells),
+            ("validation envs", validation_probe_dir(env, runs),
+             [paper, RANDOM, *SCHEDULES, *cells])):
+        checkpoint_path = os.path.join(directory, CKPT)
+        results, runs_per_row = {}, None
+        if checkpoint.exists(checkpoint_path):
+            results = dict(checkpoint.load(checkpoint_path, readonly=True)["results"])
+            with open(os.path.join(directory, "config.json")) as f:
+                runs_per_row = json.load(f)["probe"]["runs"]
+        count = lambda row: len(np.asarray(dict(results.get(row, {})).get("score", [])))
+        done = [row for row in expected if runs_per_row and count(row) == runs_per_row]
+        left = [row for row in expected if row not in done]
+        lines.append(f"probe on {name} ({directory}): {len(done)}/{len(expected)} of the "
+                     "screen's rows" + (f"; left: {', '.join(left)}" if left else ""))
+    verdict = current_verdict(env, runs)
+    lines.append("verdict: " + (f"winner {verdict['winner']}" if verdict["winner"]
+                                else "not decided yet") + f" (cells scored: "
+                 f"{', '.join(verdict['cells']) or 'none'})")
+    return "\n".join(lines)
+
+
 def _run(command: list[str], dry_run: bool) -> None:
     shown = ["python", *command[1:]] if command[0] == sys.executable else command
     print("$ " + " ".join(shown), flush=True)
@@ -310,7 +363,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.screen",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", choices=("acrobot", "mountaincar"), required=True)
-    parser.add_argument("--stage", choices=("all", "report"), default="all")
+    parser.add_argument("--stage", choices=("all", "report", "status"), default="all",
+                        help="all: every step, resumable; report: screen.md from the "
+                        "probes; status: how far it is (read-only)")
     parser.add_argument("--runs-dir", default=RUNS,
                         help="the directory of the studies and probes (default runs; "
                         "from a pinned worktree: the main checkout's runs/)")
@@ -318,6 +373,9 @@ def main(argv=None) -> int:
                         help="print the commands of the stages, run nothing")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     env, runs = args.env, args.runs_dir
+    if args.stage == "status":
+        print(status(env, runs))
+        return 0
     try:
         if not args.dry_run:
             prepare(env, runs)

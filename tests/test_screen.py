@@ -205,3 +205,48 @@ def test_winner_study_scores_meta_on_the_paper_study_evaluation_seeds():
             assert config.meta.exploring_starts == (cell in ("exploring-starts", COMBINATION))
             assert config.meta.model_error_features == (cell in ("model-error", COMBINATION))
             assert config.meta.domain_randomisation == (cell == "domain-randomisation")
+
+
+def test_status_reads_cells_and_probes_without_writing(tmp_path, monkeypatch):
+    """--stage status: not started before config.json; then each cell's meta-batches,
+    each probe's finished rows of the screen, the verdict so far; nothing written."""
+    import json
+
+    from experiments import checkpoint
+
+    monkeypatch.chdir(tmp_path)
+    assert screen.main(["--env", "acrobot", "--stage", "status"]) == 0
+    assert not os.listdir(tmp_path)
+    assert screen.status("acrobot") == "runs/screen-acrobot: not started (no config.json)"
+    screen.prepare("acrobot")
+    base = "runs/screen-acrobot/base"
+    os.makedirs(os.path.join(base, "train"))
+    with open(os.path.join(base, "config.json"), "w") as f:
+        json.dump({"study": {"env": "acrobot", "preset": "paper", "approaches": ["META"],
+                             "meta": {"batch_size": 10}, "meta_episodes": 500,
+                             "eval_runs": 100}, "created": "t0", "git_commit": "abc"}, f)
+    checkpoint.save(os.path.join(base, "train", "checkpoint.msgpack"), {
+        "next_batch": 3, "meta": {}, "records": {"score": np.full(30, -120.0),
+                                                 "rollout_lengths": np.full((30, 10), 4)}})
+    probe = "runs/probe-acrobot-paper-train"
+    os.makedirs(probe)
+    with open(os.path.join(probe, "config.json"), "w") as f:
+        json.dump({"probe": {"runs": 2}}, f)
+    checkpoint.save(os.path.join(probe, "checkpoint.msgpack"), {"results": {
+        "META base": {"score": np.zeros(2)}, "META model-error": {"score": np.zeros(1)},
+        RANDOM: {"score": np.zeros(2)}}})
+    before = sorted(os.path.join(d, f) for d, _, fs in os.walk(tmp_path) for f in fs)
+    text = screen.status("acrobot")
+    assert sorted(os.path.join(d, f) for d, _, fs in os.walk(tmp_path) for f in fs) == before
+    lines = text.splitlines()
+    assert lines[0].startswith("runs/screen-acrobot: acrobot screen, started ")
+    assert "cell base: train: 3/50 meta-batches (30 of 500 meta-episodes)" in lines
+    assert "  mean score per 100 meta-episodes (the last over 30): -120.0" in lines
+    assert "cell exploring-starts: not started" in lines
+    assert not any(line.startswith("evaluate") for line in lines)
+    assert ("probe on paper-train (runs/probe-acrobot-paper-train): 1/4 of the screen's "
+            "rows; left: META exploring-starts, META domain-randomisation, "
+            "META model-error") in lines  # model-error has 1 of its 2 runs
+    assert any(line.startswith("probe on validation envs (runs/screen-acrobot/validation): "
+                               "0/12 ") for line in lines)
+    assert lines[-1] == "verdict: not decided yet (cells scored: none)"
