@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import jax
@@ -71,6 +72,7 @@ def _save(path, tree):
 def _write(bar, line):
     if is_main_process():
         bar.write(line)
+        sys.stdout.flush()  # a log file sees each batch line as it is written
 
 
 def load_train(config, out, trainer):

@@ -42,17 +42,24 @@ def test_smoke_acrobot_end_to_end(smoke_acrobot):
 
 
 def test_resume_after_sigkill_is_exact(run_env, smoke_acrobot, tmp_path):
-    """Kill the run right after its first checkpoint, resume, compare bit for bit.
+    """Kill the run right after its first batch line in a log file (as docs/studies.md
+    stops a study), resume, compare bit for bit.
 
-    The training stage only: its checkpoint, byte for byte the uninterrupted study's,
-    is all the evaluation reads of it (the study's other outputs follow from it)."""
+    The line reaches the file while the run goes on (stdout is flushed after each batch
+    line, not only when its buffer fills), after the batch's checkpoint. The training
+    stage only: its checkpoint, byte for byte the uninterrupted study's, is all the
+    evaluation reads of it (the study's other outputs follow from it)."""
     out = str(tmp_path / "killed")
     args = [*SMOKE, "--out", out, "--stage", "train"]
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=REPO,
-                            env=run_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    log = tmp_path / "study.log"
+    buffered = {k: v for k, v in run_env.items() if k != "PYTHONUNBUFFERED"}
+    with open(log, "w") as stdout:
+        proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=REPO,
+                                env=buffered, stdout=stdout, stderr=subprocess.DEVNULL)
     first = os.path.join(out, "train", "checkpoint.msgpack")
     deadline = time.time() + 300
-    while not os.path.exists(first) and proc.poll() is None and time.time() < deadline:
+    while "meta-batch 1/" not in log.read_text() and proc.poll() is None \
+            and time.time() < deadline:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
