@@ -103,6 +103,11 @@ def validation_probe_dir(env: str, runs: str = RUNS) -> str:
     return os.path.join(screen_dir(env, runs), "validation")
 
 
+def paper_row(env: str) -> str:
+    """The paper study's META row in the probes (``META <env>-paper-projection``)."""
+    return f"META {os.path.basename(paper_study(env))}"
+
+
 def train_command(env: str, cell: str, options: list[str], runs: str = RUNS) -> list[str]:
     """The meta-training of one cell (``python -m experiments.run ...``)."""
     return [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
@@ -185,11 +190,10 @@ def prepare(env: str, runs: str = RUNS) -> dict:
 
 def _scores(probe_dir: str) -> dict:
     """``{row: [runs] scores}`` of a probe's finished rows (empty without one)."""
-    path = os.path.join(probe_dir, "probe.json")
-    if not os.path.exists(path):
-        return {}
-    with open(path) as f:
-        return {r: np.asarray(s, np.float64) for r, s in json.load(f)["scores"].items()}
+    from tools.meta_probe import load_report
+
+    reported = load_report(probe_dir)
+    return reported[0] if reported else {}
 
 
 def current_verdict(env: str, runs: str = RUNS) -> dict:
@@ -205,7 +209,7 @@ def verdict(env: str, train_scores: dict, validation_scores: dict) -> dict:
     from experiments.report import mean_se, paired_difference
     from tools.meta_probe import RANDOM, SCHEDULES
 
-    paper = f"META {os.path.basename(paper_study(env))}"
+    paper = paper_row(env)
     schedules = [s for s in SCHEDULES if s in validation_scores]
     best = (max(schedules, key=lambda s: validation_scores[s].mean())
             if len(schedules) == len(SCHEDULES) else None)
@@ -283,12 +287,11 @@ def report(env: str, runs: str = RUNS) -> str:
               f"Factors that help: {result['helping_factors']}.",
               f"Winner: {result['winner'] if result['winner'] else 'not decided yet'}."]
     if result["winner"] not in (None, "none"):
-        shown = lambda c: " ".join(["python", *c[1:]])
         lines += ["", "The winner's study (2000 meta-episodes, META only, the paper study's "
                   "evaluation seeds), from a worktree pinned at one commit, then its report "
                   "against the paper study:", "", "```bash",
-                  *map(shown, winner_commands(env, result["winner"],
-                                              result["helping_factors"], runs)), "```"]
+                  *map(_shown, winner_commands(env, result["winner"],
+                                               result["helping_factors"], runs)), "```"]
     text = "\n".join(lines) + "\n"
     checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.md"), text)
     checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.json"),
@@ -325,7 +328,7 @@ def status(env: str, runs: str = RUNS) -> str:
         [COMBINATION] if os.path.exists(os.path.join(screen_dir(env, runs), COMBINATION))
         else [])
     cells = [f"META {c}" for c in trained]
-    paper = f"META {os.path.basename(paper_study(env, runs))}"
+    paper = paper_row(env)
     for name, directory, expected in (
             ("paper-train", train_probe_dir(env, runs), cells),
             ("validation envs", validation_probe_dir(env, runs),
@@ -348,9 +351,13 @@ def status(env: str, runs: str = RUNS) -> str:
     return "\n".join(lines)
 
 
+def _shown(command: list[str]) -> str:
+    """A command as a user would type it (``python`` for this interpreter)."""
+    return " ".join(["python", *command[1:]] if command[0] == sys.executable else command)
+
+
 def _run(command: list[str], dry_run: bool) -> None:
-    shown = ["python", *command[1:]] if command[0] == sys.executable else command
-    print("$ " + " ".join(shown), flush=True)
+    print("$ " + _shown(command), flush=True)
     if not dry_run:
         subprocess.run(command, check=True)
 

@@ -15,9 +15,8 @@ META = "META acrobot-paper-projection"
 def _probe(directory, scores, seed=3_000_017, runs=3):
     os.makedirs(directory)
     with open(os.path.join(directory, "probe.json"), "w") as f:
-        json.dump({"scores": scores}, f)
-    with open(os.path.join(directory, "config.json"), "w") as f:
-        json.dump({"probe": {"seed": seed, "runs": runs, "batch_size": runs}}, f)
+        json.dump({"probe": {"seed": seed, "runs": runs, "batch_size": runs},
+                   "scores": scores}, f)
     return str(directory)
 
 

@@ -141,6 +141,18 @@ def test_dry_run_prints_every_stage_and_writes_nothing(tmp_path, monkeypatch, ca
     assert paths and all(p.startswith("/x/runs/") for p in paths)
 
 
+def _write_probes(train: dict, validation: dict) -> None:
+    """The two probes' probe.json (as `tools.meta_probe.report` writes them) under runs/."""
+    import json
+
+    for directory, scores in (("runs/probe-acrobot-paper-train", train),
+                              ("runs/screen-acrobot/validation", validation)):
+        os.makedirs(directory, exist_ok=True)
+        with open(os.path.join(directory, "probe.json"), "w") as f:
+            json.dump({"probe": {"runs": 32},
+                       "scores": {r: s.tolist() for r, s in scores.items()}}, f)
+
+
 def test_report_records_the_rule_first_and_applies_it(tmp_path, monkeypatch):
     """screen.md from the probes' probe.json files: the rule as recorded when the
     screen started (config.json, written once), every scored cell, the verdict."""
@@ -152,11 +164,7 @@ def test_report_records_the_rule_first_and_applies_it(tmp_path, monkeypatch):
     assert set(record["validation_envs"]["ranges"]) >= {"gravity", "link_mass_1"}
     train, validation = _probes(_per_cell(-140, -140, -140, -140),
                                 _per_cell(-138, -136, -150, -150))
-    for directory, scores in (("runs/probe-acrobot-paper-train", train),
-                              ("runs/screen-acrobot/validation", validation)):
-        os.makedirs(directory, exist_ok=True)
-        with open(os.path.join(directory, "probe.json"), "w") as f:
-            json.dump({"scores": {r: s.tolist() for r, s in scores.items()}}, f)
+    _write_probes(train, validation)
     text = screen.report("acrobot")
     assert screen.RULE in text and "Winner: none." in text
     assert "| exploring-starts |" in text and "Best schedule on V: K=32." in text
@@ -168,10 +176,7 @@ def test_report_records_the_rule_first_and_applies_it(tmp_path, monkeypatch):
     # With a winner the report gives its study's two commands.
     train, validation = _probes(_per_cell(-140, -135, -150, -140),
                                 _per_cell(-138, -125, -150, -150))
-    for directory, scores in (("runs/probe-acrobot-paper-train", train),
-                              ("runs/screen-acrobot/validation", validation)):
-        with open(os.path.join(directory, "probe.json"), "w") as f:
-            json.dump({"scores": {r: s.tolist() for r, s in scores.items()}}, f)
+    _write_probes(train, validation)
     text = screen.report("acrobot")
     assert "Winner: exploring-starts." in text
     assert ("python -m experiments.run --env acrobot --approaches META "

@@ -284,6 +284,18 @@ def prepare(args, studies: list[StudyMeta], out: str) -> None:
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
 
 
+def load_report(out: str) -> tuple[dict, dict] | None:
+    """``({row: scores [runs]}, probe identity)`` from ``out``'s ``probe.json`` (the rows
+    finished when `report` last wrote it); None without one."""
+    path = os.path.join(out, "probe.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        reported = json.load(f)
+    return ({r: np.asarray(s, np.float64) for r, s in reported["scores"].items()},
+            reported["probe"])
+
+
 def report(out: str) -> str:
     """probe.md and probe.json from the checkpoint (every finished row); the markdown."""
     from experiments.report import mean_se, paired_difference

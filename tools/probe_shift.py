@@ -9,31 +9,26 @@ For each row scored in both (besides the META row), the edge ``META - row`` on e
 probe's runs and its change ``(META - row on the first) - (META - row on the second)``,
 paired over run i of each (same seed, different env): mean ± SE with a 95% bootstrap CI.
 A positive change means the edge shrank from the first probe to the second. Reads each
-probe's ``probe.json`` and ``config.json``; prints markdown, computes nothing else.
+probe's ``probe.json``; prints markdown, computes nothing else.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
-import numpy as np
-
 
 def load_probe(directory: str) -> tuple[dict, dict]:
-    """``(scores, probe identity)`` of a reported probe: ``probe.json``'s ``{row: [runs]}``
-    and ``config.json``'s ``probe`` record (ValueError naming a missing file)."""
-    paths = [os.path.join(directory, name) for name in ("probe.json", "config.json")]
-    for path in paths:
-        if not os.path.exists(path):
-            raise ValueError(f"{path} not found: is {directory} a reported probe "
-                             "(python -m tools.meta_probe ...)?")
-    with open(paths[0]) as f:
-        scores = {r: np.asarray(s, np.float64) for r, s in json.load(f)["scores"].items()}
-    with open(paths[1]) as f:
-        return scores, json.load(f)["probe"]
+    """``(scores, probe identity)`` of a reported probe (`tools.meta_probe.load_report`;
+    ValueError naming the missing ``probe.json``)."""
+    from tools.meta_probe import load_report
+
+    reported = load_report(directory)
+    if reported is None:
+        raise ValueError(f"{os.path.join(directory, 'probe.json')} not found: is {directory} "
+                         "a reported probe (python -m tools.meta_probe ...)?")
+    return reported
 
 
 def shift(first: dict, second: dict, meta: str) -> dict:
