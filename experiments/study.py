@@ -29,7 +29,7 @@ from experiments.records import (append_batch, check_finite, dataclass_fields,
                                  randomised_params)
 from rlmeta import schedules
 from rlmeta.dyna import make_dyna
-from rlmeta.meta import make_meta_trainer
+from rlmeta.meta import make_meta_trainer, make_population, member, population_keys
 from rlmeta.parallel import batch_mesh, is_main_process, shard_runs, to_host
 
 EVAL_SEED_OFFSET = 1_000_003
@@ -64,6 +64,26 @@ def _setup(config, split, batch_size):
     return env, params, dyna, trainer, mesh, play
 
 
+# (trainer, per-run params, members in parallel or 0 for one metareasoner) -> the jitted
+# play of meta-training, where it is not `_setup`'s: compiled once per process.
+_TRAINING_PLAY: dict = {}
+
+
+def _training_play(config, trainer, play):
+    """The jitted play of meta-training: ``play`` (`_setup`'s), or with per-run env params
+    (domain randomisation) or a population, its own, built once per trainer."""
+    randomised, population = config.meta.domain_randomisation, config.meta.population > 1
+    if not (randomised or population):
+        return play
+    key = (id(trainer), randomised, config.meta.members_in_parallel if population else 0)
+    if key not in _TRAINING_PLAY or _TRAINING_PLAY[key][0] is not trainer:
+        players = make_population(trainer, config.meta.members_in_parallel) \
+            if population else trainer
+        _TRAINING_PLAY[key] = (trainer, jax.jit(
+            players.play_per_run_params if randomised else players.play))
+    return _TRAINING_PLAY[key][1]
+
+
 def _save(path, tree):
     if is_main_process():
         checkpoint.save(path, tree)
@@ -75,9 +95,38 @@ def _write(bar, line):
         sys.stdout.flush()  # a log file sees each batch line as it is written
 
 
+def member_seeds(config) -> list[int]:
+    """The seeds of the study's metareasoners: ``[seed]``, or with ``meta.population`` S
+    the S seeds ``seed .. seed + S - 1`` (member s is the metareasoner of seed + s)."""
+    return [config.seed + s for s in range(config.meta.population)]
+
+
+def member_name(seed: int) -> str:
+    """A population member's name in the training records: ``seed-<seed>``."""
+    return f"seed-{seed}"
+
+
+def member_records(seed: int, population: int, records: dict) -> dict:
+    """``{seed: records}`` of each metareasoner of a study with master ``seed`` and
+    ``meta.population`` (a lone one's training records are flat, a population's keyed by
+    `member_name`)."""
+    if population == 1:
+        return {seed: records}
+    return {seed + s: dict(records[member_name(seed + s)]) for s in range(population)}
+
+
+def fresh_meta(config, trainer):
+    """The study's untrained metareasoner(s): `MetaTrainer.init` of ``PRNGKey(seed)``, or a
+    population's members stacked (`rlmeta.meta.population_keys`)."""
+    if config.meta.population == 1:
+        return trainer.init(jax.random.PRNGKey(config.seed))
+    return make_population(trainer).init(population_keys(config.seed, config.meta.population))
+
+
 def load_train(config, out, trainer):
-    """``(meta_state, next_batch, records)`` from the training checkpoint (or fresh)."""
-    meta = trainer.init(jax.random.PRNGKey(config.seed))
+    """``(meta_state, next_batch, records)`` from the training checkpoint (or fresh); a
+    population's meta state has a leading member axis."""
+    meta = fresh_meta(config, trainer)
     path = os.path.join(out, TRAIN_CKPT)
     if not checkpoint.exists(path):
         return meta, 0, {}
@@ -92,44 +141,63 @@ def load_train(config, out, trainer):
 
 def train(config, out):
     """Meta-train for ``config.meta_episodes`` on the train env (paper-train for our envs),
-    checkpointing every batch."""
+    checkpointing every batch; with ``meta.population`` S, S metareasoners as one
+    program (`rlmeta.meta.make_population`), member s with every stream of seed + s:
+    its run keys, its metareasoner's init key, its randomised env params."""
     _, params, _, trainer, _, play = _setup(config, "train", config.meta.batch_size)
+    play = _training_play(config, trainer, play)
     randomised = config.meta.domain_randomisation
+    seeds = member_seeds(config)
+    population = config.meta.population > 1
     if randomised:
         from rlmeta.envs import randomise
-
-        play = jax.jit(trainer.play_per_run_params)  # training only: compiled once here
-        params_root = jax.random.PRNGKey(config.seed + RANDOMISATION_SEED_OFFSET)
     b = config.meta.batch_size
     num_batches = config.meta_episodes // b
     meta, start, records = load_train(config, out, trainer)
     if start >= num_batches:
         return
+    roots = [jax.random.PRNGKey(s) for s in seeds]
+    params_roots = [jax.random.PRNGKey(s + RANDOMISATION_SEED_OFFSET) for s in seeds]
+    stack = (lambda trees: jax.tree.map(lambda *x: np.stack(x), *trees)) if population \
+        else (lambda trees: trees[0])
+    unstack = (lambda tree: [member(tree, i) for i in range(len(seeds))]) if population \
+        else (lambda tree: [tree])
     # The learn flag is traced: the frozen evaluation of META reuses this compilation.
-    root = jax.random.PRNGKey(config.seed)
     with tqdm(total=config.meta_episodes, initial=start * b, desc="meta-train", unit="ep",
               disable=not (config.progress and is_main_process()), dynamic_ncols=True) as bar:
         for j in range(start, num_batches):
-            keys = jax.random.split(jax.random.fold_in(root, j), b)
-            epsilon = float(config.meta.epsilon(int(meta.episodes)))
+            keys = stack([jax.random.split(jax.random.fold_in(root, j), b) for root in roots])
+            # Every member has played as many meta-episodes: one epsilon for all.
+            epsilon = float(config.meta.epsilon(int(np.ravel(meta.episodes)[0])))
             t0 = time.time()
-            run_params = (randomise(config.env, params, jax.random.fold_in(params_root, j), b)
-                          if randomised else params)
+            member_params = ([randomise(config.env, params, jax.random.fold_in(root, j), b)
+                              for root in params_roots] if randomised else [params])
+            run_params = stack(member_params) if randomised else params
             meta, episodes = to_host(play(meta, keys, run_params, epsilon, True))
-            new = {"score": episodes.score, "rollout_lengths": episodes.rollout_lengths,
-                   "actions": episodes.actions, "rewards": episodes.rewards,
-                   "epsilon": np.full((b,), epsilon, np.float32),
-                   **dataclass_fields(episodes.stats),
-                   **dataclass_fields(episodes.plans, "plan."),
-                   **(randomised_params(config.env, params, run_params) if randomised
-                      else {})}
-            check_finite(new, f"meta-training batch {j + 1}")
-            records = append_batch(records, new)
+            for i, (seed, played) in enumerate(zip(seeds, unstack(episodes))):
+                new = {"score": played.score, "rollout_lengths": played.rollout_lengths,
+                       "actions": played.actions, "rewards": played.rewards,
+                       "epsilon": np.full((b,), epsilon, np.float32),
+                       **dataclass_fields(played.stats),
+                       **dataclass_fields(played.plans, "plan."),
+                       **(randomised_params(config.env, params, member_params[i])
+                          if randomised else {})}
+                where = f"meta-training batch {j + 1}" + (
+                    f", member {member_name(seed)}" if population else "")
+                check_finite(new, where)
+                if population:
+                    records[member_name(seed)] = append_batch(
+                        dict(records.get(member_name(seed), {})), new)
+                else:
+                    records = append_batch(records, new)
             _save(os.path.join(out, TRAIN_CKPT),
                   {"meta": meta, "next_batch": j + 1, "records": records})
             bar.update(b)
+            members_text = (" (members " + ", ".join(
+                f"{np.mean(p.score):.1f}" for p in unstack(episodes)) + ")"
+                if population else "")
             _write(bar, f"meta-batch {j + 1}/{num_batches}: "
-                        f"score {np.mean(episodes.score):.1f}, "
+                        f"score {np.mean(episodes.score):.1f}{members_text}, "
                         f"mean K {np.mean(episodes.rollout_lengths):.1f}, epsilon {epsilon:.2f}, "
                         f"{time.time() - t0:.0f}s")
 
@@ -285,17 +353,23 @@ def status(out: str, per: int = 100) -> str:
         done = int(saved["next_batch"])
         lines.append(f"train: {done}/{study['meta_episodes'] // batch} meta-batches "
                      f"({done * batch} of {study['meta_episodes']} meta-episodes)")
+        population = int(study["meta"].get("population", 1))
+        if population > 1:
+            lines[-1] += (f", a population of {population} (seeds {study['seed']}-"
+                          f"{study['seed'] + population - 1})")
         if done:
-            records = dict(saved["records"])
-            score = np.asarray(records["score"], np.float64)
-            k = np.asarray(records["rollout_lengths"], np.float64).mean(axis=-1)
-            starts = range(0, len(score), per)
-            last = len(score) - starts[-1]
-            tail = f" (the last over {last})" if last < per else ""
-            lines.append(f"  mean score per {per} meta-episodes{tail}: "
-                         + ", ".join(f"{score[i:i + per].mean():.1f}" for i in starts))
-            lines.append(f"  mean K per {per} meta-episodes{tail}: "
-                         + ", ".join(f"{k[i:i + per].mean():.1f}" for i in starts))
+            members = member_records(study["seed"], population, dict(saved["records"]))
+            for seed, own in members.items():
+                name = f"member {member_name(seed)}: " if population > 1 else ""
+                score = np.asarray(own["score"], np.float64)
+                k = np.asarray(own["rollout_lengths"], np.float64).mean(axis=-1)
+                starts = range(0, len(score), per)
+                last = len(score) - starts[-1]
+                tail = f" (the last over {last})" if last < per else ""
+                lines.append(f"  {name}mean score per {per} meta-episodes{tail}: "
+                             + ", ".join(f"{score[i:i + per].mean():.1f}" for i in starts))
+                lines.append(f"  {name}mean K per {per} meta-episodes{tail}: "
+                             + ", ".join(f"{k[i:i + per].mean():.1f}" for i in starts))
     path = os.path.join(out, EVAL_CKPT)
     results = (dict(checkpoint.load(path, readonly=True, warn=fallbacks.append)["results"])
                if checkpoint.exists(path) else {})

@@ -140,6 +140,18 @@ def validate(config: StudyConfig) -> None:
         if size % config.num_processes:
             raise ValueError(f"{name} ({size}) must be a multiple of num-processes "
                              f"({config.num_processes}): every process runs a part of a batch")
+    population = config.meta.population
+    if config.meta.members_in_parallel > population:
+        raise ValueError(f"meta.members_in_parallel ({config.meta.members_in_parallel}) "
+                         f"must be at most meta.population ({population})")
+    if config.seed + population - 1 > MAX_SEED:
+        raise ValueError(f"seed + meta.population - 1 must be at most {MAX_SEED} (member s "
+                         f"draws the streams of seed + s), got {config.seed + population - 1}")
+    if population > 1 and "META" in config.approaches and config.stage in (
+            "all", "evaluate", "report"):
+        raise ValueError(f"meta.population {population}: a population is meta-trained "
+                         "here (--stage train, or --stage status); its members are scored "
+                         "with python -m tools.meta_probe")
     # The metareasoner keeps every meta-transition (one per decision) of its training.
     needed = config.meta_episodes * config.dyna.num_phases
     if config.meta.replay_capacity < needed:

@@ -140,6 +140,14 @@ class MetaConfig:
         (`experiments.study.train`). Off: the paper (one params object for all).
       model_error_features: the meta-state is the paper's 5 features followed by
         `error_features` (10 in all). Needs ``DynaConfig.diagnostics``. Off: the paper.
+      population: S, metareasoners meta-trained side by side as one program
+        (`make_population`: every learning state and run gets a leading member axis).
+        A study's member s draws every stream of the study's seed + s, so it is the
+        metareasoner that seed trains alone (`population_keys`). The trainer itself
+        ignores it: the study builds the population. 1: one metareasoner (the paper).
+      members_in_parallel: a population's members vmapped at once (`make_population`):
+        1, one after another in the one program, bit-identical to lone trainings; up to
+        S, batched for an accelerator (float drift). Ignored without a population.
     """
 
     dqn: DQNConfig = DQNConfig(target_update_period=2**30)
@@ -155,6 +163,8 @@ class MetaConfig:
     exploring_starts: bool = False
     domain_randomisation: bool = False
     model_error_features: bool = False
+    population: int = 1
+    members_in_parallel: int = 1
 
     def __post_init__(self):
         # replay_capacity against the study's budget: experiments.run.validate.
@@ -167,6 +177,8 @@ class MetaConfig:
         cc.check_count("meta.batch_size", self.batch_size)
         cc.check_positive("meta.reward_scale", self.reward_scale)
         cc.check_count("meta.replay_capacity", self.replay_capacity)
+        cc.check_count("meta.population", self.population)
+        cc.check_count("meta.members_in_parallel", self.members_in_parallel)
         for name in ("exploring_starts", "domain_randomisation", "model_error_features"):
             cc.check_choice(f"meta.{name}", getattr(self, name), (False, True))
 
@@ -373,3 +385,58 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
 
     return MetaTrainer(init=init, play=play, greedy_rollout_lengths=greedy_actions,
                        config=config, play_per_run_params=play_per_run_params)
+
+
+class Population(NamedTuple):
+    """S metareasoners as one program: `MetaTrainer`'s functions over a leading member
+    axis (see `make_population`)."""
+
+    init: Callable  # (keys [S, 2]) -> MetaState, every leaf with a leading axis S
+    # (meta [S], run_keys [S, B, 2], env_params (shared by all), epsilon, learn) ->
+    # (meta [S], MetaEpisodes with leading axes [S, B])
+    play: Callable
+    # `play` with env_params a leading axis [S, B] on every leaf (member s, run i)
+    play_per_run_params: Callable
+    trainer: MetaTrainer
+
+
+def make_population(trainer: MetaTrainer, members_in_parallel: int = 1) -> Population:
+    """``trainer`` over a population: member s plays its own run keys with its own
+    meta-DQN, replay and meta-key; epsilon and the learn flag are shared (every member
+    has played the same number of meta-episodes). Each member's B runs are split over
+    the trainer's mesh as in one metareasoner's batch.
+
+    ``members_in_parallel``: how many members one step of the program's loop over the
+    members (`jax.lax.map`) `vmap`s. 1 plays them one after another within the one
+    compiled program, each with exactly the arithmetic of a metareasoner trained alone,
+    so member s equals it bit for bit (tests/test_population.py); on a CPU, whose cores
+    the B runs already fill, that costs nothing. More vmaps that many members at once,
+    for an accelerator's width; XLA then batches the arithmetic differently and a member
+    drifts from its lone training by float rounding (docs/findings.md measures it).
+    Not jitted: the caller decides.
+    """
+    cc.check_count("members_in_parallel", members_in_parallel)
+    chunk = None if members_in_parallel == 1 else members_in_parallel
+
+    def play(meta, run_keys, env_params, epsilon, learn_flag=True):
+        return jax.lax.map(lambda m: trainer.play(m[0], m[1], env_params, epsilon, learn_flag),
+                           (meta, run_keys), batch_size=chunk)
+
+    def play_per_run_params(meta, run_keys, env_params, epsilon, learn_flag=True):
+        return jax.lax.map(
+            lambda m: trainer.play_per_run_params(*m, epsilon, learn_flag),
+            (meta, run_keys, env_params), batch_size=chunk)
+
+    return Population(init=jax.vmap(trainer.init), play=play,
+                      play_per_run_params=play_per_run_params, trainer=trainer)
+
+
+def population_keys(seed: int, population: int) -> jax.Array:
+    """``[S, 2]``: ``PRNGKey(seed + s)`` for each member s, the keys that `--seed seed +
+    s` gives one metareasoner (its `MetaTrainer.init` key and its runs' root)."""
+    return jnp.stack([jax.random.PRNGKey(seed + s) for s in range(population)])
+
+
+def member(tree, index: int):
+    """Member ``index`` of a population's pytree (every leaf's leading axis)."""
+    return jax.tree.map(lambda x: x[index], tree)
