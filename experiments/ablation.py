@@ -230,7 +230,7 @@ def run_cells(config: AblationConfig, out: str) -> None:
 def main(argv=None) -> int:
     """The CLI: parse, lock and record the output directory, run the cells, report."""
     from experiments.checkpoint import CheckpointError
-    from experiments.cli_parsing import error_text, run_stages
+    from experiments.cli_parsing import exit_status, run_stages
     from experiments.lock import StudyLock
     from experiments.output import check_output_path
 
@@ -241,8 +241,7 @@ def main(argv=None) -> int:
         check_output_path(out)
         lock = StudyLock(out).acquire()
     except ValueError as e:
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return 2
+        return exit_status(e)
 
     def stages():
         prepare(config, out)

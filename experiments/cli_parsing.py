@@ -1,7 +1,9 @@
-"""What the two CLIs (`experiments.run`, `experiments.ablation`) share: tyro parsing
-that reports a config's refusal as one line (`cli`, `Rejected`, `qualify`), the pre-scan
-of an option that picks the defaults (`prescan`), one line per error (`error_text`), and
-the line and exit status of an interrupted command (`interrupted`)."""
+"""What the CLIs (`experiments.run`, `experiments.ablation`, `experiments.screen`, the
+probe's `tools.meta_probe`) share: tyro parsing that reports a config's refusal as one
+line (`cli`, `Rejected`, `qualify`), the pre-scan of an option that picks the defaults
+(`prescan`), one line per error (`error_text`), the one map from an error to the exit
+status (`exit_status`, and `run_stages` around a CLI's stages), and the line and exit
+status of an interrupted command (`interrupted`)."""
 
 from __future__ import annotations
 
@@ -207,25 +209,45 @@ def error_text(e: BaseException) -> str:
     return " ".join(text.split())
 
 
-def run_stages(stages, *, bad_input: int = 2) -> int:
-    """Run a CLI's stages, ``stages()``, and return its exit status: 0 when they finish;
-    after one error line on stderr, ``bad_input`` for a ValueError (input found bad only
-    while running) and 3 for an untrusted checkpoint, a diverged run or the disk
-    (CheckpointError, DivergedError, OSError); `INTERRUPTED` for Ctrl-C. The caller
-    releases what it holds (its lock) in its own ``finally``."""
+def exit_status(error: BaseException, *, bad_input: int = 2, unwritable: int = 3) -> int:
+    """The exit status of a CLI stopped by ``error``, after saying why on stderr (one
+    ``error:`` line, or `interrupted`'s): ``bad_input`` for a ValueError (input found bad);
+    3 for an untrusted checkpoint or a diverged run (CheckpointError, DivergedError);
+    ``unwritable`` for an OSError (the disk; the message names the file); a failed
+    stage's own exit status for a CalledProcessError (3 if it had none); `INTERRUPTED`
+    for Ctrl-C. Any other error is re-raised: it is a bug, and its traceback says where.
+    Every CLI (run, ablation, screen, probe) maps its errors through this one function."""
+    import subprocess
     import sys
 
     from experiments.checkpoint import CheckpointError
     from experiments.records import DivergedError
 
+    if isinstance(error, KeyboardInterrupt):
+        return interrupted()
+    if isinstance(error, subprocess.CalledProcessError):
+        command = " ".join(map(str, error.cmd[1:]))
+        print(f"error: a stage failed (exit {error.returncode}): {command}", file=sys.stderr)
+        return error.returncode or 3
+    if isinstance(error, (CheckpointError, DivergedError)):
+        code = 3
+    elif isinstance(error, ValueError):
+        code = bad_input
+    elif isinstance(error, OSError):
+        code = unwritable
+    else:
+        raise error
+    print(f"error: {error_text(error)}", file=sys.stderr)
+    return code
+
+
+def run_stages(stages, *, bad_input: int = 2) -> int:
+    """Run a CLI's stages, ``stages()``, and return its exit status: 0 when they finish,
+    else `exit_status` of the error that stopped them (``bad_input`` for a ValueError,
+    input found bad only while running). The caller releases what it holds (its lock) in
+    its own ``finally``."""
     try:
         stages()
-    except ValueError as e:
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return bad_input
-    except (CheckpointError, DivergedError, OSError) as e:
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return 3
-    except KeyboardInterrupt:
-        return interrupted()
+    except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 (exit_status re-raises bugs)
+        return exit_status(e, bad_input=bad_input)
     return 0

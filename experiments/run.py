@@ -37,8 +37,8 @@ from rlmeta.parallel import host_device_flag
 
 host_device_flag()
 
-from experiments.cli_parsing import (Rejected, cli, error_text, prescan, qualify,  # noqa: E402
-                                     run_stages)
+from experiments.cli_parsing import (Rejected, cli, error_text, exit_status,  # noqa: E402
+                                     prescan, qualify, run_stages)
 from experiments.output import (check_comparison, output_dir, prepare_output,  # noqa: E402
                                 take_lock)
 from experiments.presets import preset_config  # noqa: E402
@@ -65,8 +65,7 @@ def main(argv=None) -> int:
     try:
         config = parse(argv)
     except ValueError as e:
-        print(f"error: {error_text(e)}", file=sys.stderr)
-        return 2
+        return exit_status(e)
     if config.num_processes > 1:
         from rlmeta.parallel import initialize_distributed
 

@@ -24,13 +24,13 @@ Each cell is a study directory ``runs/screen-<env>/<cell>`` made by ``python -m
 experiments.run ... --approaches META --stage train`` (never evaluated on
 ``paper-test``). Its greedy META is then scored by `tools.meta_probe` twice:
 
-- on ``paper-train``, 32 seeds no study uses (`tools.meta_probe.PROBE_SEED`), beside
+- on ``paper-train``, 32 seeds no study uses (`experiments.probe.PROBE_SEED`), beside
   random meta-actions and the schedules: the rows join the probe of the paper studies
   (``runs/probe-<env>-paper-train``), so every row there is paired;
-- on the validation envs: 32 runs (run seeds `tools.meta_probe.VALIDATION_SEED`), run
+- on the validation envs: 32 runs (run seeds `experiments.probe.VALIDATION_SEED`), run
   i on its own env params drawn from the env's domain-randomisation distribution about
   ``paper-train`` (`rlmeta.envs.randomisation`; params seed
-  `tools.meta_probe.VALIDATION_PARAMS_SEED`), beside the paper study's META (the
+  `experiments.probe.VALIDATION_PARAMS_SEED`), beside the paper study's META (the
   ``paper`` preset's 2000 meta-episodes, ``runs/<env>-paper-projection``), random
   meta-actions and the schedules (``runs/screen-<env>/validation``).
 
@@ -48,6 +48,9 @@ import subprocess
 import sys
 
 import numpy as np
+
+from experiments import probe
+from experiments.probe import RANDOM, SCHEDULES
 
 META_EPISODES = 500
 TRAIN_SEED = 1  # meta-training seed of every cell (the paper studies use 0)
@@ -119,16 +122,14 @@ def train_command(env: str, cell: str, options: list[str], runs: str = RUNS) -> 
 def probe_commands(env: str, cells: list[str], runs: str = RUNS) -> list[list[str]]:
     """The two probes that score ``cells``: on paper-train, and on the validation envs
     (with the paper study's META)."""
-    from tools import meta_probe
-
     dirs = [os.path.join(screen_dir(env, runs), c) for c in cells]
-    probe = [sys.executable, "-m", "tools.meta_probe"]
+    command = [sys.executable, "-m", "tools.meta_probe"]
     return [
-        [*probe, *dirs, "--env-preset", "paper-train", "--no-progress",
+        [*command, *dirs, "--env-preset", "paper-train", "--no-progress",
          "--out", train_probe_dir(env, runs)],
-        [*probe, paper_study(env, runs), *dirs, "--env-preset", "paper-train",
-         "--randomised", "--seed", str(meta_probe.VALIDATION_SEED),
-         "--params-seed", str(meta_probe.VALIDATION_PARAMS_SEED), "--no-progress",
+        [*command, paper_study(env, runs), *dirs, "--env-preset", "paper-train",
+         "--randomised", "--seed", str(probe.VALIDATION_SEED),
+         "--params-seed", str(probe.VALIDATION_PARAMS_SEED), "--no-progress",
          "--out", validation_probe_dir(env, runs)],
     ]
 
@@ -166,7 +167,6 @@ def prepare(env: str, runs: str = RUNS) -> dict:
     from experiments.resume import git_commit, utc_now
     from rlmeta.envs import make
     from rlmeta.envs.randomisation import ranges
-    from tools import meta_probe
 
     path = os.path.join(screen_dir(env, runs), "config.json")
     if os.path.exists(path):
@@ -178,9 +178,9 @@ def prepare(env: str, runs: str = RUNS) -> dict:
                    "cells": CELLS, "factors": list(FACTORS)},
         "rule": RULE,
         "validation_envs": {"base": "paper-train", "ranges": ranges(env, params),
-                            "params_seed": meta_probe.VALIDATION_PARAMS_SEED,
-                            "run_seed": meta_probe.VALIDATION_SEED, "runs": 32},
-        "probe_seed": meta_probe.PROBE_SEED,
+                            "params_seed": probe.VALIDATION_PARAMS_SEED,
+                            "run_seed": probe.VALIDATION_SEED, "runs": 32},
+        "probe_seed": probe.PROBE_SEED,
         "git_commit": git_commit(), "created": utc_now(),
     }
     os.makedirs(screen_dir(env, runs), exist_ok=True)
@@ -190,9 +190,7 @@ def prepare(env: str, runs: str = RUNS) -> dict:
 
 def _scores(probe_dir: str) -> dict:
     """``{row: [runs] scores}`` of a probe's finished rows (empty without one)."""
-    from tools.meta_probe import load_report
-
-    reported = load_report(probe_dir)
+    reported = probe.load_report(probe_dir)
     return reported[0] if reported else {}
 
 
@@ -207,7 +205,6 @@ def verdict(env: str, train_scores: dict, validation_scores: dict) -> dict:
     over, with the paired differences; the combination's factors; the winner (or
     "none", or None while cells are missing)."""
     from experiments.report import mean_se, paired_difference
-    from tools.meta_probe import RANDOM, SCHEDULES
 
     paper = paper_row(env)
     schedules = [s for s in SCHEDULES if s in validation_scores]
@@ -305,7 +302,6 @@ def status(env: str, runs: str = RUNS) -> str:
     finished, and the rule's verdict on the rows as they are."""
     from experiments import checkpoint
     from experiments.study import status as study_status
-    from tools.meta_probe import CKPT, RANDOM, SCHEDULES
 
     path = os.path.join(screen_dir(env, runs), "config.json")
     if not os.path.exists(path):
@@ -333,7 +329,7 @@ def status(env: str, runs: str = RUNS) -> str:
             ("paper-train", train_probe_dir(env, runs), cells),
             ("validation envs", validation_probe_dir(env, runs),
              [paper, RANDOM, *SCHEDULES, *cells])):
-        checkpoint_path = os.path.join(directory, CKPT)
+        checkpoint_path = os.path.join(directory, probe.CKPT)
         results, runs_per_row = {}, None
         if checkpoint.exists(checkpoint_path):
             results = dict(checkpoint.load(checkpoint_path, readonly=True)["results"])
@@ -365,7 +361,7 @@ def _run(command: list[str], dry_run: bool) -> None:
 def main(argv=None) -> int:
     """The CLI: record the screen, train and score the single-factor cells, then the
     combination if the rule asks for it, and report."""
-    from experiments.cli_parsing import interrupted
+    from experiments.cli_parsing import run_stages
 
     parser = argparse.ArgumentParser(prog="python -m experiments.screen",
                                      description=__doc__.split("\n\n")[0])
@@ -383,7 +379,8 @@ def main(argv=None) -> int:
     if args.stage == "status":
         print(status(env, runs))
         return 0
-    try:
+
+    def stages():
         if not args.dry_run:
             prepare(env, runs)
         if args.stage == "all":
@@ -401,13 +398,9 @@ def main(argv=None) -> int:
                         _run(command, False)
         if not args.dry_run:
             print(report(env, runs), end="")
-    except subprocess.CalledProcessError as e:
-        print(f"error: a stage failed (exit {e.returncode}): {' '.join(e.cmd[1:])}",
-              file=sys.stderr)
-        return e.returncode or 3
-    except KeyboardInterrupt:
-        return interrupted()
-    return 0
+
+    # A failed stage: its exit status (`exit_status`), after one line naming it.
+    return run_stages(stages)
 
 
 if __name__ == "__main__":

@@ -358,9 +358,11 @@ def status(out: str, per: int = 100) -> str:
             lines[-1] += (f", a population of {population} (seeds {study['seed']}-"
                           f"{study['seed'] + population - 1})")
         if done:
-            members = member_records(study["seed"], population, dict(saved["records"]))
-            for seed, own in members.items():
-                name = f"member {member_name(seed)}: " if population > 1 else ""
+            records = dict(saved["records"])
+            members = ({"": records} if population == 1 else
+                       {f"member {member_name(seed)}: ": own for seed, own in
+                        member_records(study["seed"], population, records).items()})
+            for name, own in members.items():
                 score = np.asarray(own["score"], np.float64)
                 k = np.asarray(own["rollout_lengths"], np.float64).mean(axis=-1)
                 starts = range(0, len(score), per)

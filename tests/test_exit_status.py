@@ -1,15 +1,16 @@
-"""`experiments.cli_parsing.run_stages`: how each way a CLI's stages can end maps to its
-exit status, with one error line on stderr (shared by the study, ablation and probe CLIs).
-Nothing is compiled."""
+"""`experiments.cli_parsing.exit_status` and `run_stages`: how each way a CLI's stages can
+end maps to its exit status, with one error line on stderr (shared by the study,
+ablation, screen and probe CLIs). Nothing is compiled."""
 
 from __future__ import annotations
 
 import errno
+import subprocess
 
 import pytest
 
 from experiments.checkpoint import CheckpointError
-from experiments.cli_parsing import INTERRUPTED, run_stages
+from experiments.cli_parsing import INTERRUPTED, exit_status, run_stages
 from experiments.records import DivergedError
 
 
@@ -47,3 +48,19 @@ def test_finished_stages_exit_0_and_ctrl_c_exits_130(capsys):
 def test_other_errors_are_not_swallowed():
     with pytest.raises(ZeroDivisionError):
         run_stages(lambda: 1 / 0)
+
+
+def test_a_failed_stage_exits_with_its_own_status(capsys):
+    """The screen's stages are subprocesses: a failed one's status, and its command."""
+    failed = subprocess.CalledProcessError(2, ["python", "-m", "experiments.run", "--env", "x"])
+    assert run_stages(_raising(failed)) == 2
+    assert capsys.readouterr().err == ("error: a stage failed (exit 2): -m experiments.run "
+                                       "--env x\n")
+    assert exit_status(subprocess.CalledProcessError(0, ["python", "-m", "x"])) == 3
+
+
+def test_an_unwritable_output_can_be_bad_input(capsys):
+    """Before any stage, the probe refuses an output path it cannot use with exit 2."""
+    error = OSError(errno.EACCES, "Permission denied", "/runs/probe")
+    assert exit_status(error, unwritable=2) == 2
+    assert capsys.readouterr().err == "error: /runs/probe: Permission denied\n"

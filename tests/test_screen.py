@@ -9,7 +9,7 @@ import os
 import numpy as np
 
 from experiments import screen
-from tools.meta_probe import RANDOM, SCHEDULES
+from experiments.probe import RANDOM, SCHEDULES
 
 PAPER = "META acrobot-paper-projection"
 COMBINATION = screen.COMBINATION
@@ -113,7 +113,7 @@ def test_config_from_record_round_trips_and_refuses_unknown_fields():
 
     from rlmeta.dyna import DynaConfig
     from rlmeta.meta import MetaConfig
-    from tools.meta_probe import config_from_record
+    from experiments.probe import config_from_record
 
     dyna = DynaConfig.paper("acrobot")
     record = json.loads(json.dumps(dataclasses.asdict(dyna)))
@@ -142,7 +142,7 @@ def test_dry_run_prints_every_stage_and_writes_nothing(tmp_path, monkeypatch, ca
 
 
 def _write_probes(train: dict, validation: dict) -> None:
-    """The two probes' probe.json (as `tools.meta_probe.report` writes them) under runs/."""
+    """The two probes' probe.json (as `experiments.probe.report` writes them) under runs/."""
     import json
 
     for directory, scores in (("runs/probe-acrobot-paper-train", train),

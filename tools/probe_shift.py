@@ -20,9 +20,9 @@ import sys
 
 
 def load_probe(directory: str) -> tuple[dict, dict]:
-    """``(scores, probe identity)`` of a reported probe (`tools.meta_probe.load_report`;
+    """``(scores, probe identity)`` of a reported probe (`experiments.probe.load_report`;
     ValueError naming the missing ``probe.json``)."""
-    from tools.meta_probe import load_report
+    from experiments.probe import load_report
 
     reported = load_report(directory)
     if reported is None:
