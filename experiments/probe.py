@@ -17,10 +17,15 @@ env's domain-randomisation distribution, `rlmeta.envs.randomisation`, with
 
 - ``META <name>``: each given study's metareasoner (its finished meta-training
   checkpoint), greedy (epsilon 0, not learning), starting at K = 0 as in a study's
-  evaluation;
-- ``RANDOM``: a uniformly random meta-policy (every decision UP, DOWN or NOOP with
-  probability 1/3, from K = 0);
-- the schedules ``K=0``, ``K=16``, ``K=32``, ``DEC``, ``INC``, ``INC-DEC``.
+  evaluation; a population study (``--meta.population``) gives one row per member,
+  ``META <name>/seed-<s>``;
+- with ``--ensemble NAME DIR ...``, ``META NAME``: every metareasoner of the DIRs acting
+  as one, greedy on the mean of their Q-values (`rlmeta.meta.ensemble_state`);
+- the baselines (``--baselines``, default all): ``RANDOM``, a uniformly random
+  meta-policy (every decision UP, DOWN or NOOP with probability 1/3, from K = 0), and
+  the schedules ``K=0``, ``K=16``, ``K=32``, ``DEC``, ``INC``, ``INC-DEC``. With
+  ``--reuse-rows STUDY`` the schedules are that study's evaluation runs, taken rather than
+  recomputed, where the probe scores exactly those runs (`reused_rows`).
 
 Rows already in the directory are kept, so a later call with another study adds only its
 META row (the baselines are computed once). Each row records the commit it was computed
@@ -79,21 +84,26 @@ def config_from_record(cls, record: dict):
 
 @dataclasses.dataclass(frozen=True)
 class StudyMeta:
-    """What the probe needs of one study: its env, inner and meta configs, and where its
-    trained metareasoner is."""
+    """What the probe needs of one metareasoner: its study's env, inner and meta
+    configs, and where it is (a study's, or one member of a study's population)."""
 
     name: str  # the row is "META <name>"
     directory: str
     env: str
     dyna: object  # DynaConfig
-    meta: object  # MetaConfig
+    meta: object  # MetaConfig (of one metareasoner: population 1)
     meta_episodes: int
     git_commit: str | None
+    seed: int = 0  # its meta-training seed
+    population: int = 1  # the study's population size S
+    member: int | None = None  # its index in the population (None: a lone one)
 
 
-def read_study(directory: str) -> StudyMeta:
-    """`StudyMeta` of the study in ``directory`` (its config.json); ValueError (one line)
-    if it is not a study of ours with a finished meta-training."""
+def read_studies(directory: str) -> list[StudyMeta]:
+    """The metareasoners of the study in ``directory`` (its config.json): one, named
+    after the directory, or a population's S members, ``<directory name>/seed-<s>``.
+    ValueError (one line) if it is not a study of ours with a meta-training checkpoint."""
+    from experiments.study import member_name
     from rlmeta.dyna import DynaConfig
     from rlmeta.meta import MetaConfig
 
@@ -106,26 +116,65 @@ def read_study(directory: str) -> StudyMeta:
         raise ValueError(f"{directory}: no study's config.json ({e})") from None
     if not os.path.exists(os.path.join(directory, TRAIN_CKPT)):
         raise ValueError(f"{directory}: no meta-training checkpoint ({TRAIN_CKPT})")
-    return StudyMeta(
-        name=os.path.basename(os.path.normpath(directory)), directory=directory,
-        env=study["env"], dyna=config_from_record(DynaConfig, study["dyna"]),
-        meta=config_from_record(MetaConfig, study["meta"]),
-        meta_episodes=int(study["meta_episodes"]), git_commit=record.get("git_commit"))
+    meta = config_from_record(MetaConfig, study["meta"])
+    name = os.path.basename(os.path.normpath(directory))
+    common = dict(directory=directory, env=study["env"],
+                  dyna=config_from_record(DynaConfig, study["dyna"]),
+                  meta=dataclasses.replace(meta, population=1, members_in_parallel=1),
+                  meta_episodes=int(study["meta_episodes"]),
+                  git_commit=record.get("git_commit"), population=meta.population)
+    seed = int(study.get("seed", 0))
+    if meta.population == 1:
+        return [StudyMeta(name=name, seed=seed, **common)]
+    return [StudyMeta(name=f"{name}/{member_name(seed + s)}", seed=seed + s, member=s,
+                      **common) for s in range(meta.population)]
 
 
 def load_meta(study: StudyMeta, trainer):
-    """The study's trained `MetaState` (read-only: nothing in the study changes).
-    ValueError if its meta-training is not finished."""
+    """The metareasoner's trained `MetaState` (read-only: nothing in the study changes);
+    a population member's, sliced from the population's. ValueError if its
+    meta-training is not finished."""
     import jax
     from flax import serialization
+
+    from rlmeta.meta import make_population, member, population_keys
 
     saved = checkpoint.load(os.path.join(study.directory, TRAIN_CKPT), readonly=True)
     done = int(saved["next_batch"]) * study.meta.batch_size
     if done < study.meta_episodes:
         raise ValueError(f"{study.directory}: meta-training is not finished "
                          f"({done} of {study.meta_episodes} meta-episodes)")
-    template = trainer.init(jax.random.PRNGKey(0))
-    return serialization.from_state_dict(template, saved["meta"])
+    if study.member is None:
+        template = trainer.init(jax.random.PRNGKey(0))
+        return serialization.from_state_dict(template, saved["meta"])
+    template = make_population(trainer).init(population_keys(0, study.population))
+    return member(serialization.from_state_dict(template, saved["meta"]), study.member)
+
+
+@dataclasses.dataclass(frozen=True)
+class Ensemble:
+    """A row that is several metareasoners acting as one: greedy on the mean of their
+    Q-values (`rlmeta.meta.ensemble_state`)."""
+
+    name: str  # the row is "META <name>"
+    members: tuple  # StudyMeta of each member
+
+
+def read_ensemble(spec: list[str]) -> Ensemble:
+    """``--ensemble NAME DIR [DIR ...]``: every metareasoner of the DIRs (a population's
+    members each). ValueError unless they share one meta config and meta-training."""
+    if len(spec) < 2:
+        raise ValueError("--ensemble takes a name, then at least one study directory")
+    members = tuple(m for directory in spec[1:] for m in read_studies(directory))
+    first = members[0]
+    for m in members[1:]:
+        if (m.meta, m.meta_episodes) != (first.meta, first.meta_episodes):
+            raise ValueError(f"--ensemble: {m.directory} has another meta config or "
+                             f"meta-training length than {first.directory}")
+    names = [m.name for m in members]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--ensemble: two members share a name: {names}")
+    return Ensemble(name=spec[0], members=members)
 
 
 def probe_identity(args, env_name: str, dyna) -> dict:
@@ -146,8 +195,17 @@ def default_out(args, env_name: str) -> str:
     return os.path.join("runs", "probe-" + "-".join(p.replace("=", "") for p in parts))
 
 
-def compute(args, studies: list[StudyMeta], out: str) -> dict:
-    """Compute every missing row's batches, checkpointing after each; the results."""
+def baselines(args) -> list[str]:
+    """The probe's baseline rows, in report order (``--baselines``; default RANDOM and
+    every schedule)."""
+    return [r for r in [RANDOM, *SCHEDULES] if r in args.baselines]
+
+
+def compute(args, studies: list[StudyMeta], out: str, ensemble: Ensemble | None = None,
+            reuse: str | None = None) -> dict:
+    """Compute every missing row's batches, checkpointing after each; the results.
+    ``ensemble``: one more META row; ``reuse``: a study whose evaluation supplies the
+    schedule rows instead (`reused_rows`)."""
     import jax
     from tqdm import tqdm
 
@@ -155,7 +213,7 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
     from rlmeta import schedules
     from rlmeta.dyna import make_dyna
     from rlmeta.envs import make, override, randomise
-    from rlmeta.meta import make_meta_trainer
+    from rlmeta.meta import ensemble_state, make_meta_trainer
     from rlmeta.parallel import batch_mesh, shard_runs, to_host
 
     first = studies[0]
@@ -168,7 +226,17 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
     b, num_batches = args.batch_size, args.runs // args.batch_size
     path = os.path.join(out, CKPT)
     results = dict(checkpoint.load(path)["results"]) if os.path.exists(path) else {}
-    rows = [f"META {s.name}" for s in studies] + [RANDOM, *SCHEDULES]
+    metas = {f"META {s.name}": s for s in studies}
+    if ensemble is not None:
+        metas[f"META {ensemble.name}"] = ensemble
+    rows = [*metas, *baselines(args)]
+    if reuse is not None:
+        for row, records in reused_rows(args, first, reuse).items():
+            if row in rows and len(np.asarray(dict(results.get(row, {})).get(
+                    "score", []))) < args.runs:
+                results[row] = records
+                checkpoint.save(path, {"results": results})
+                _note_row(out, row, None, reused_from=reuse)
     root = jax.random.PRNGKey(args.seed)
 
     def batch_params(j):
@@ -177,14 +245,14 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
         key = jax.random.fold_in(jax.random.PRNGKey(args.params_seed), j)
         return randomise(first.env, params, key, b)
 
-    built = {}  # MetaConfig -> (trainer, jitted play): one compilation per config
+    built = {}  # (MetaConfig, ensemble) -> (trainer, jitted play): one compile each
 
-    def players(config):
-        if config not in built:
-            trainer = make_meta_trainer(dyna, config, limit, mesh)
-            built[config] = (trainer, jax.jit(trainer.play_per_run_params if args.randomised
-                                              else trainer.play))
-        return built[config]
+    def players(config, as_ensemble=False):
+        if (config, as_ensemble) not in built:
+            trainer = make_meta_trainer(dyna, config, limit, mesh, ensemble=as_ensemble)
+            built[config, as_ensemble] = (trainer, jax.jit(
+                trainer.play_per_run_params if args.randomised else trainer.play))
+        return built[config, as_ensemble]
 
     run_schedule = None
     done = sum(len(np.asarray(dict(results.get(r, {})).get("score", []))) for r in rows)
@@ -195,11 +263,16 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
             start = len(np.asarray(records["score"])) // b if records else 0
             if start >= num_batches:
                 continue
-            if row.startswith("META ") or row == RANDOM:
+            study = metas.get(row)
+            if isinstance(study, Ensemble):
+                trainer, play = players(study.members[0].meta, as_ensemble=True)
+                lone = players(study.members[0].meta)[0]
+                meta = ensemble_state([load_meta(m, lone) for m in study.members])
+                epsilon = 0.0
+            elif study is not None or row == RANDOM:
                 # RANDOM plays with the first study's trainer: with epsilon 1 and no
                 # learning its actions are uniform draws from the metareasoner's key,
                 # whatever the network or its features (exploring starts only train).
-                study = studies[rows.index(row)] if row != RANDOM else None
                 trainer, play = players(study.meta if study else first.meta)
                 meta = (load_meta(study, trainer) if study
                         else trainer.init(jax.random.PRNGKey(args.seed)))
@@ -212,7 +285,7 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
             for j in range(start, num_batches):
                 t0 = time.time()
                 keys = jax.random.split(jax.random.fold_in(root, j), b)
-                if row.startswith("META ") or row == RANDOM:
+                if study is not None or row == RANDOM:
                     episodes = to_host(play(meta, keys, batch_params(j), epsilon, False)[1])
                     stats, plans, score = episodes.stats, episodes.plans, episodes.score
                 else:
@@ -225,7 +298,7 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
                 records = append_batch(records, new)
                 results[row] = records
                 checkpoint.save(path, {"results": results})
-                _note_row(out, row, study if row.startswith("META ") else None)
+                _note_row(out, row, study)
                 bar.update(b)
                 bar.write(f"{row} batch {j + 1}/{num_batches}: mean score "
                           f"{np.mean(score):.1f}, {time.time() - t0:.0f}s")
@@ -233,12 +306,50 @@ def compute(args, studies: list[StudyMeta], out: str) -> dict:
     return results
 
 
+def reused_rows(args, probe_study: StudyMeta, directory: str) -> dict:
+    """``{schedule: records}`` of the finished schedule rows of the study in
+    ``directory``, which are this probe's rows run for run: the probe scores on that
+    study's test env (its env, ``paper-test`` preset and test params) with its
+    evaluation seeds (``--seed`` = its seed + `EVAL_SEED_OFFSET`, ``--batch-size`` its
+    eval batch size, ``--runs`` its eval runs) and its inner config, so the same
+    programs on the same keys would compute the same runs
+    (tests/test_cli.py::test_meta_probe_reproduces_the_study_and_resumes). ValueError
+    naming what differs otherwise."""
+    from experiments.study import EVAL_CKPT, EVAL_SEED_OFFSET
+    from rlmeta.dyna import DynaConfig
+    from rlmeta.envs import study_presets
+
+    try:
+        with open(os.path.join(directory, "config.json")) as f:
+            study = json.load(f)["study"]
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"--reuse-rows: {directory}: no study's config.json ({e})") from None
+    wanted = {"env": (study["env"], probe_study.env),
+              "env preset": (study_presets(study["env"])[1], args.env_preset),
+              "env params": (list(study.get("test_env_params", [])), list(args.env_params)),
+              "randomised": (False, args.randomised),
+              "seed": (int(study["seed"]) + EVAL_SEED_OFFSET, args.seed),
+              "batch size": (int(study["eval_batch_size"]), args.batch_size),
+              "runs": (int(study["eval_runs"]), args.runs),
+              "inner config": (config_from_record(DynaConfig, study["dyna"]),
+                               probe_study.dyna)}
+    differ = [name for name, (theirs, ours) in wanted.items() if theirs != ours]
+    if differ:
+        raise ValueError(f"--reuse-rows: {directory} scored other runs than this probe "
+                         f"(differs in: {', '.join(differ)})")
+    results = dict(checkpoint.load(os.path.join(directory, EVAL_CKPT), readonly=True)
+                   ["results"])
+    return {row: dict(results[row]) for row in SCHEDULES if row in results
+            and len(np.asarray(dict(results[row])["score"])) == args.runs}
+
+
 def _record_path(out: str) -> str:
     return os.path.join(out, "config.json")
 
 
-def _note_row(out: str, row: str, study: StudyMeta | None) -> None:
-    """Record in config.json the commit a row was computed at (and a META's study)."""
+def _note_row(out: str, row: str, study, reused_from: str | None = None) -> None:
+    """Record in config.json the commit a row was computed at, and a META's study (its
+    population member, an ensemble's members) or the study a row was reused from."""
     from experiments.resume import git_commit, utc_now
 
     with open(_record_path(out)) as f:
@@ -247,26 +358,40 @@ def _note_row(out: str, row: str, study: StudyMeta | None) -> None:
     if row in rows:
         return
     rows[row] = {"git_commit": git_commit(), "started": utc_now()}
-    if study is not None:
-        rows[row].update(study=study.directory, study_git_commit=study.git_commit,
-                         meta_episodes=study.meta_episodes,
-                         meta=dataclasses.asdict(study.meta))
+    if reused_from is not None:
+        rows[row]["reused_from"] = reused_from
+    if isinstance(study, Ensemble):
+        rows[row]["ensemble"] = [_describe(m) for m in study.members]
+    elif study is not None:
+        rows[row].update(_describe(study))
     checkpoint.atomic_write_text(_record_path(out), json.dumps(record, indent=2))
 
 
-def prepare(args, studies: list[StudyMeta], out: str) -> None:
-    """Check the studies agree and ``out`` holds this probe (or nothing); record it."""
+def _describe(study: StudyMeta) -> dict:
+    """What config.json records of a META row's metareasoner."""
+    described = dict(study=study.directory, study_git_commit=study.git_commit,
+                     meta_episodes=study.meta_episodes, meta=dataclasses.asdict(study.meta))
+    if study.member is not None:
+        described.update(seed=study.seed, population=study.population, member=study.member)
+    return described
+
+
+def prepare(args, studies: list[StudyMeta], out: str,
+            ensemble: Ensemble | None = None) -> None:
+    """Check the studies (and an ensemble's members) agree and ``out`` holds this probe
+    (or nothing); record it."""
     from experiments.output import check_output_path
     from experiments.resume import git_commit, utc_now
 
     first = studies[0]
-    for s in studies[1:]:
+    for s in [*studies[1:], *(ensemble.members if ensemble else ())]:
         if s.env != first.env or s.dyna != first.dyna:
             raise ValueError(f"{s.directory} has another env or inner config than "
                              f"{first.directory}: one probe holds one set of inner runs")
-    names = [s.name for s in studies]
+    names = [s.name for s in studies] + ([ensemble.name] if ensemble else [])
     if len(set(names)) != len(names):
-        raise ValueError(f"two studies share a directory name: {names}")
+        raise ValueError(f"two rows share a name (a study's directory or the ensemble's): "
+                         f"{names}")
     check_output_path(out)
     identity = probe_identity(args, first.env, first.dyna)
     path = _record_path(out)
@@ -375,6 +500,17 @@ def parse(argv):
                         help="runs per vmapped batch (one checkpoint each)")
     parser.add_argument("--out", default=None, help="probe directory (default "
                         "runs/probe-<env>-<preset>...)")
+    parser.add_argument("--ensemble", nargs="+", metavar="NAME_THEN_DIRS", default=None,
+                        help="one more row, META NAME: every metareasoner of the given "
+                        "study directories (a population's members each) acting greedily "
+                        "on the mean of their Q-values; e.g. --ensemble pop runs/a runs/b")
+    parser.add_argument("--baselines", nargs="*", choices=[RANDOM, *SCHEDULES],
+                        default=[RANDOM, *SCHEDULES], metavar="ROW",
+                        help="the baseline rows (default RANDOM and every schedule)")
+    parser.add_argument("--reuse-rows", default=None, metavar="STUDY",
+                        help="take the schedule rows from this study's evaluation instead "
+                        "of computing them: the probe must score its runs (its test env, "
+                        "--seed its seed + 1000003, its --batch-size and --runs)")
     parser.add_argument("--stage", choices=("all", "run", "report"), default="all")
     parser.add_argument("--no-progress", dest="progress", action="store_false")
     args = parser.parse_args(argv)
@@ -397,7 +533,8 @@ def main(argv=None) -> int:
 
     args = parse(sys.argv[1:] if argv is None else argv)
     try:
-        studies = [read_study(d) for d in args.studies]
+        studies = [m for d in args.studies for m in read_studies(d)]
+        ensemble = read_ensemble(args.ensemble) if args.ensemble is not None else None
         from rlmeta.envs import make, override, randomisation
 
         _, params = make(studies[0].env, args.env_preset)
@@ -406,14 +543,16 @@ def main(argv=None) -> int:
             raise ValueError(f"--randomised: {studies[0].env} declares no "
                              "randomisation distribution")
         out = args.out or default_out(args, studies[0].env)
-        prepare(args, studies, out)
+        prepare(args, studies, out, ensemble)
+        if args.reuse_rows:
+            reused_rows(args, studies[0], args.reuse_rows)  # refused before any run
         lock = StudyLock(out).acquire()
     except (ValueError, OSError) as e:
         return exit_status(e, unwritable=2)
 
     def stages():
         if args.stage in ("all", "run"):
-            compute(args, studies, out)
+            compute(args, studies, out, ensemble, args.reuse_rows)
         if args.stage in ("all", "report"):
             print(report(out), end="")
 

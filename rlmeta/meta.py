@@ -33,7 +33,7 @@ from rlmeta import buffer as replay
 from rlmeta import config_checks as cc
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
-from rlmeta.dqn import DQNConfig, DQNState, linear_schedule, make_dqn
+from rlmeta.dqn import DQNConfig, DQNState, epsilon_greedy, linear_schedule, make_dqn
 from rlmeta.dyna import Dyna, PhaseStats, PlanStats
 from rlmeta.parallel import shard_runs
 
@@ -224,11 +224,16 @@ class MetaTrainer(NamedTuple):
 
 
 def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
-                      mesh=None) -> MetaTrainer:
+                      mesh=None, ensemble: bool = False) -> MetaTrainer:
     """The metareasoner over inner runs of ``dyna`` (``episode_limit``: env step limit).
 
     With a ``mesh`` (`rlmeta.parallel.batch_mesh`) the B inner runs are split over its
     devices; the meta-DQN itself is small and runs replicated.
+
+    ``ensemble``: the metareasoner is several trained ones acting as one
+    (`ensemble_state`): its agent's parameters carry a leading member axis, and each
+    meta-action is epsilon-greedy on the mean of the members' Q-values. It only plays:
+    ``learn_flag`` is ignored (nothing is learned) and its ``init`` is not used.
     """
     if config.model_error_features and not dyna.config.diagnostics:
         raise ValueError("meta.model_error_features needs the model diagnostics "
@@ -255,6 +260,16 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         if not config.model_error_features:
             return paper
         return jnp.concatenate([paper, error_features(stats, k)])
+
+    if ensemble:
+        def q_values(params, obs):
+            """The members' mean Q-values (``params``: a leading member axis)."""
+            return jnp.mean(jax.vmap(dqn.q_values, in_axes=(0, None))(params, obs), axis=0)
+
+        def act(params, key, obs, epsilon):
+            return epsilon_greedy(key, q_values(params, obs), epsilon)
+    else:
+        q_values, act = dqn.q_values, dqn.act
 
     feats = jax.vmap(meta_state)
     phase = shard_runs(dyna.phase, (0,), mesh)
@@ -307,6 +322,8 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
         init_keys, eval_keys = jax.vmap(jax.random.split, out_axes=1)(run_keys)
 
         def learn_from(meta, transitions, key, flag):
+            if ensemble:  # members trained elsewhere: an ensemble only plays
+                return meta
             agent, buf = jax.lax.cond(
                 flag, lambda a, r: learn(a, r, transitions, key),
                 lambda a, r: (a, r), meta.agent, meta.replay)
@@ -323,7 +340,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
                                                obs, jnp.zeros((b,), jnp.float32)),
                               prev_key, jnp.logical_and(learn_flag, i > 0))
             key, act_key, learn_key = jax.random.split(meta.key, 3)
-            actions = jax.vmap(dqn.act, in_axes=(None, 0, 0, None))(
+            actions = jax.vmap(act, in_axes=(None, 0, 0, None))(
                 meta.agent.params, jax.random.split(act_key, b), obs, epsilon
             )
             k = apply_action(k, actions, cap)
@@ -368,7 +385,7 @@ def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
 
     def greedy_actions(params, obs):
         """The greedy meta-actions (UP / DOWN / NOOP indices) for features ``[B, F]`` (F: `num_features`)."""
-        return jnp.argmax(dqn.q_values(params, obs), axis=-1)
+        return jnp.argmax(q_values(params, obs), axis=-1)
 
     shared_init = shard_runs(dyna.init, (0, None), mesh)
     per_run_init = shard_runs(dyna.init, (0, 0), mesh)
@@ -440,3 +457,14 @@ def population_keys(seed: int, population: int) -> jax.Array:
 def member(tree, index: int):
     """Member ``index`` of a population's pytree (every leaf's leading axis)."""
     return jax.tree.map(lambda x: x[index], tree)
+
+
+def ensemble_state(members: list[MetaState]) -> MetaState:
+    """Trained metareasoners as one, for a trainer made with ``ensemble=True``: their
+    agents stacked on a leading member axis (every member's online and target
+    parameters); the meta-key, replay and episode count of the first (an ensemble plays
+    greedily and learns nothing, so only the parameters matter)."""
+    if not members:
+        raise ValueError("an ensemble needs at least one member")
+    agent = jax.tree.map(lambda *x: jnp.stack(x), *[m.agent for m in members])
+    return members[0].replace(agent=agent)

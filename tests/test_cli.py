@@ -296,6 +296,36 @@ def test_meta_probe_reproduces_the_study_and_resumes(run_env, smoke_acrobot, tmp
     assert "differs in: runs" in capsys.readouterr().err
 
 
+def test_meta_probe_reuses_a_studys_schedule_rows(smoke_acrobot, tmp_path, capsys):
+    """--reuse-rows: on the study's test env and evaluation seeds the schedule rows are
+    the study's own runs, taken, not recomputed (no schedule batch is played); on other
+    seeds the probe is refused before it runs, naming what differs."""
+    from experiments.study import EVAL_CKPT, EVAL_SEED_OFFSET
+    from tools import meta_probe
+
+    out = str(tmp_path / "reused")
+    args = [smoke_acrobot, "--env-preset", "paper-test", "--env-params", SUBSTEPS,
+            "--seed", str(0 + EVAL_SEED_OFFSET), "--runs", "2", "--batch-size", "2",
+            "--baselines", "K=0", "K=16", "--reuse-rows", smoke_acrobot, "--out", out,
+            "--no-progress"]
+    assert meta_probe.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "META acrobot batch 1/1" in printed and "K=0 batch" not in printed
+    study = dict(checkpoint.load(os.path.join(smoke_acrobot, EVAL_CKPT))["results"])
+    results = dict(checkpoint.load(os.path.join(out, "checkpoint.msgpack"))["results"])
+    assert set(results) == {"META acrobot", "K=0", "K=16"}  # the baselines asked for
+    for row in ("K=0", "K=16"):
+        for name, values in dict(study[row]).items():
+            np.testing.assert_array_equal(np.asarray(results[row][name]), values)
+    with open(os.path.join(out, "config.json")) as f:
+        assert json.load(f)["rows"]["K=16"]["reused_from"] == smoke_acrobot
+    other = list(args)
+    other[other.index("--seed") + 1] = str(1 + EVAL_SEED_OFFSET)
+    other[other.index("--out") + 1] = str(tmp_path / "other")
+    assert meta_probe.main(other) == 2
+    assert "scored other runs than this probe (differs in: seed)" in capsys.readouterr().err
+
+
 def test_meta_probe_on_randomised_validation_envs(run_env, smoke_acrobot, tmp_path):
     """--randomised: every run on its own params, drawn within the env's declared ranges
     and recorded per run, the same in every row (paired)."""

@@ -7,8 +7,11 @@ exactly and falls back one batch; status shows each member."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -16,10 +19,11 @@ import numpy as np
 import pytest
 
 from experiments import checkpoint, run, study
-from helpers import cli, flip_byte, snapshot, tiny_config
+from helpers import REPO, cli, flip_byte, snapshot, tiny_config
 from rlmeta.dyna import make_dyna
 from rlmeta.envs import make
-from rlmeta.meta import MetaConfig, make_meta_trainer, make_population, member, population_keys
+from rlmeta.meta import (MetaConfig, ensemble_state, make_meta_trainer, make_population, member,
+                         population_keys)
 from rlmeta.model import ModelConfig
 from rlmeta.parallel import batch_mesh
 
@@ -34,7 +38,9 @@ def trainers():
                         epsilon_decay_episodes=2, updates_per_transition=2)
     # Each member's two runs split over two devices, as a study's batch is.
     trainer = make_meta_trainer(dyna, config, params.max_steps_in_episode, batch_mesh(2))
-    return trainer, params
+    ensemble = make_meta_trainer(dyna, config, params.max_steps_in_episode, batch_mesh(2),
+                                 ensemble=True)
+    return trainer, params, ensemble
 
 
 def _batch_keys(j):
@@ -55,7 +61,7 @@ def _max_difference(a, b) -> float:
 
 
 def test_members_start_as_their_lone_metareasoners(trainers):
-    trainer, _ = trainers
+    trainer, _, _ = trainers
     members = make_population(trainer).init(population_keys(SEED, MEMBERS))
     for s in range(MEMBERS):
         assert _leaves_equal(member(members, s), trainer.init(jax.random.PRNGKey(SEED + s)))
@@ -66,7 +72,7 @@ def test_vmapped_members_drift_only_by_rounding(trainers):
     """members_in_parallel 2 vmaps the members (an accelerator's width): XLA batches the
     arithmetic otherwise, so the first batch agrees up to float rounding, not bit for
     bit (the drift is measured in docs/findings.md)."""
-    trainer, params = trainers
+    trainer, params, _ = trainers
     population = make_population(trainer, members_in_parallel=2)
     meta = population.init(population_keys(SEED, MEMBERS))
     epsilon = float(trainer.config.epsilon(0))
@@ -76,6 +82,41 @@ def test_vmapped_members_drift_only_by_rounding(trainers):
                                              _batch_keys(0)[s], params, epsilon, True)
         assert _max_difference(member(meta, s).agent.params, once.agent.params) < 1e-4
         np.testing.assert_allclose(member(episodes, s).score, played.score, atol=1e-3)
+
+
+def test_an_ensemble_acts_on_its_members_mean_q_values(trainers):
+    """`ensemble_state` of one metareasoner, or of it twice, plays its greedy meta-actions;
+    of two, each action is the argmax of the members' mean Q-values; it learns nothing."""
+    trainer, params, ensemble = trainers
+    play, play_ensemble = jax.jit(trainer.play), jax.jit(ensemble.play)
+    trained = [play(trainer.init(jax.random.PRNGKey(SEED + s)), _batch_keys(0)[s], params,
+                    0.5, True)[0] for s in range(MEMBERS)]
+    keys = _batch_keys(1)[0]
+    greedy = play(trained[0], keys, params, 0.0, False)[1]
+    for members in ([trained[0]], [trained[0], trained[0]]):
+        state = ensemble_state(members)
+        after, played = play_ensemble(state, keys, params, 0.0, True)
+        np.testing.assert_array_equal(played.actions, greedy.actions)
+        assert _leaves_equal(after.agent, state.agent) and _leaves_equal(after.replay,
+                                                                          state.replay)
+    both = ensemble_state(trained)
+    features = jax.random.uniform(jax.random.PRNGKey(7), (64, 5))
+    mean_q = sum(trainer_q(trainer, m.agent.params, features) for m in trained) / 2
+    chosen = np.asarray(ensemble.greedy_rollout_lengths(both.agent.params, features))
+    np.testing.assert_array_equal(chosen, np.argmax(mean_q, axis=-1))
+    alone = [np.asarray(trainer.greedy_rollout_lengths(m.agent.params, features))
+             for m in trained]
+    assert not np.array_equal(alone[0], alone[1])  # the members disagree somewhere
+    with pytest.raises(ValueError, match="at least one member"):
+        ensemble_state([])
+
+
+def trainer_q(trainer, params, features):
+    """A metareasoner's Q-values of ``features`` (its network, applied directly)."""
+    from rlmeta.dqn import make_dqn
+
+    return np.asarray(make_dqn(trainer.config.dqn, features.shape[-1], 3).q_values(
+        params, features))
 
 
 def test_population_play_refuses_a_bad_width(trainers):
@@ -159,6 +200,29 @@ def test_status_shows_each_member(studies):
     for seed in (3, 4):
         assert f"  member seed-{seed}: mean score per 100 meta-episodes" in text
         assert f"  member seed-{seed}: mean K per 100 meta-episodes" in text
+
+
+def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp_path):
+    """The probe reads a population study as one row per member, each member scoring
+    exactly as its seed's lone study; --ensemble adds the members acting as one, and
+    config.json records each row's seed and member."""
+    out = str(tmp_path / "probe")
+    result = subprocess.run(
+        [sys.executable, "-m", "tools.meta_probe", studies["population"], studies[3],
+         "--ensemble", "both", studies[3], studies[4], "--baselines", "K=0",
+         "--runs", "2", "--batch-size", "2", "--out", out, "--no-progress"],
+        cwd=REPO, env=optimised_env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    with open(os.path.join(out, "probe.json")) as f:
+        scores = json.load(f)["scores"]
+    assert set(scores) == {"META population/seed-3", "META population/seed-4",
+                           "META seed3", "META both", "K=0"}
+    assert scores["META population/seed-3"] == scores["META seed3"]
+    with open(os.path.join(out, "config.json")) as f:
+        rows = json.load(f)["rows"]
+    member_row = rows["META population/seed-4"]
+    assert (member_row["seed"], member_row["member"]) == (4, 1)
+    assert [m["study"] for m in rows["META both"]["ensemble"]] == [studies[3], studies[4]]
 
 
 @pytest.mark.parametrize("args, message", [
