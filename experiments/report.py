@@ -72,6 +72,28 @@ def bootstrap_ci(x, statistic, confidence: float = 0.95) -> tuple[float, float]:
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
+def hierarchical_bootstrap(scores, baseline=None, resamples: int = BOOTSTRAP_RESAMPLES,
+                           confidence: float = 0.95) -> dict:
+    """A population's score, ``scores [S, n]`` (member s, run i; minus ``baseline [n]``
+    run by run where given: a paired difference): the mean over members of each member's
+    mean over runs, with the SD of its two-level bootstrap as SE and the percentile CI.
+    Each resample draws S members with replacement, then n runs with replacement within
+    each drawn member, so the CI counts the meta-seed's spread as well as the runs'
+    (fixed seed: the same numbers every time)."""
+    x = np.asarray(scores, np.float64)
+    if baseline is not None:
+        x = x - np.asarray(baseline, np.float64)[None, : x.shape[1]]
+    members, runs = x.shape
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    drawn = rng.integers(0, members, (resamples, members))
+    within = rng.integers(0, runs, (resamples, members, runs))
+    means = x[drawn[..., None], within].mean(axis=(1, 2))
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return {"members": int(members), "n": int(runs), "mean": float(x.mean()),
+            "se": float(means.std(ddof=1)), "ci95": [float(low), float(high)]}
+
+
 # The model-free baseline that the paired gains of rollouts are measured against.
 MODEL_FREE = "K=0"
 

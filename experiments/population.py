@@ -1,0 +1,359 @@
+"""A population of metareasoners (issue 56): the meta-training seed counted in every META
+number, and Table 1 asked again.
+
+    python -m experiments.population --env acrobot --dry-run       # the commands, in order
+    python -m experiments.population --env acrobot --stage report  # results.md from the probes
+    python -m experiments.population --env acrobot --stage status  # how far (read-only)
+
+The design and the rule (`RULE`) are fixed here, and recorded in
+``runs/population-<env>/config.json`` by `prepare`, before any member is scored on
+``paper-test``. Per env, S = 5 metareasoners of the paper's configuration (the ``paper``
+preset), each meta-trained for `META_EPISODES` meta-episodes at B = 10 on
+``paper-train``, at meta-training seeds 1-5 (`MEMBERS`):
+
+- seeds 1 and 2 are the screen's base cells (``runs/screen-<env>/base``, ``base-seed2``:
+  the same code, `rlmeta/` unchanged since, and config);
+- seeds 3-5 are one population training (``--meta.population 3 --seed 3``, one program;
+  member s equals the lone training of seed s bit for bit on one CPU kind,
+  tests/test_population.py).
+
+Every member, and their ensemble (greedy on the mean of the five members' Q-values),
+is scored greedily from K = 0 by the probe (`experiments.probe`), in three probes:
+
+- P: ``paper-train``, the probe's 32 seeds (``runs/probe-<env>-paper-train``, beside the
+  rows already there: RANDOM, the schedules, the paper study's META, the screen's cells);
+- V: the screen's 32 validation envs and seeds (``runs/screen-<env>/validation``);
+- T: ``paper-test`` with the Table 1 studies' evaluation seeds (seed 0 + 1_000_003,
+  batches of 50, n = 100), paired with the paper-projection study's schedule rows, which
+  are reused, not recomputed (``runs/population-<env>/paper-test``).
+
+``results.md`` / ``results.json`` (`report`) hold the member rows, the population row
+with its hierarchical CI and the members' spread, and the selected and ensemble rows,
+each against the best schedule.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from experiments import probe
+from experiments.probe import SCHEDULES
+
+META_EPISODES = 500
+MEMBERS = {  # directory under runs/ -> the meta-training seeds of its metareasoners
+    "screen-{env}/base": (1,),
+    "screen-{env}/base-seed2": (2,),
+    "population-{env}/members-3-5": (3, 4, 5),
+}
+TRAINED_HERE = "population-{env}/members-3-5"  # the one training this study runs
+ENSEMBLE = "population-ensemble"  # the ensemble's row in the probes: META <name>
+# The best schedule on paper-test, named before any member is scored there: the schedule
+# with the highest mean in the committed Table 1 row of runs/<env>-paper-projection.
+BEST_SCHEDULE = {"acrobot": "INC-DEC", "mountaincar": "K=32"}
+RESAMPLES = 10_000
+
+RULE = (
+    "Population rule (fixed before any member is scored on paper-test; per env). "
+    "Members: S = 5 metareasoners of the paper's configuration, each meta-trained for 500 "
+    "meta-episodes at B = 10 on paper-train, meta-training seeds 1-5 (seeds 1 and 2: the "
+    "screen's base cells; 3-5: one population training). P = paper-train, the probe's 32 "
+    "seeds; V = the screen's 32 validation envs and seeds; T = paper-test with the Table 1 "
+    "studies' evaluation seeds, n = 100, paired with the paper-projection study's schedule "
+    "rows. Every member, and their ensemble, is scored greedily from K = 0 on P, V and T. "
+    "Three rows on T: POPULATION, the mean over members of each member's mean score, with "
+    "a 95% CI from a hierarchical bootstrap (resample members, then runs within each "
+    "member; 10000 resamples) and the members' spread beside it (SD, min, max of their "
+    "means); SELECTED, the member with the highest mean score on V (ties: the lowest "
+    "seed), chosen from V alone; ENSEMBLE, one metareasoner greedy on the mean of the five "
+    "members' Q-values. For each row, its difference to the best schedule on T, which is "
+    "named now from the committed Table 1 rows (Acrobot INC-DEC, MountainCar K=32), paired "
+    "run by run: POPULATION's CI by the hierarchical bootstrap of the paired differences, "
+    "SELECTED's and ENSEMBLE's by the paired bootstrap over the 100 runs. A row BEATS the "
+    "best schedule if that CI lies above 0, LOSES to it if below 0, and is within noise "
+    "otherwise. The paper study's single META (2000 meta-episodes, seed 0) is placed "
+    "within the members' spread on T by its mean. A second arm, if compute is left after "
+    "both envs: the same five seeds with domain-randomised meta-training, by this rule."
+)
+
+RUNS = "runs"
+
+
+def population_dir(env: str, runs: str = RUNS) -> str:
+    """``<runs>/population-<env>``: the rule's record, the paper-test probe, the report."""
+    return os.path.join(runs, f"population-{env}")
+
+
+def member_dirs(env: str, runs: str = RUNS) -> list[str]:
+    """The study directories of the members, in seed order."""
+    return [os.path.join(runs, d.format(env=env)) for d in MEMBERS]
+
+
+def member_rows(env: str) -> dict[int, str]:
+    """``{seed: probe row}`` of every member (a population member's row names its seed)."""
+    from experiments.study import member_name
+
+    rows = {}
+    for directory, seeds in MEMBERS.items():
+        name = os.path.basename(directory.format(env=env))
+        for seed in seeds:
+            rows[seed] = f"META {name}/{member_name(seed)}" if len(seeds) > 1 \
+                else f"META {name}"
+    return rows
+
+
+def test_probe_dir(env: str, runs: str = RUNS) -> str:
+    """T's probe: ``<runs>/population-<env>/paper-test``."""
+    return os.path.join(population_dir(env, runs), "paper-test")
+
+
+def train_command(env: str, runs: str = RUNS) -> list[str]:
+    """The population training of seeds 3-5 (the screen's base cell's command, with
+    ``--meta.population 3 --seed 3``)."""
+    return [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
+            "--stage", "train", "--meta-episodes", str(META_EPISODES), "--seed", "3",
+            "--meta.population", "3", "--out", os.path.join(runs, TRAINED_HERE.format(env=env)),
+            "--no-progress"]
+
+
+def probe_commands(env: str, runs: str = RUNS) -> list[list[str]]:
+    """The three probes (P, V, T) of every member and their ensemble."""
+    from experiments.screen import paper_study, train_probe_dir, validation_probe_dir
+    from experiments.study import EVAL_SEED_OFFSET
+
+    members = member_dirs(env, runs)
+    common = [sys.executable, "-m", "tools.meta_probe", *members,
+              "--ensemble", ENSEMBLE, *members, "--no-progress"]
+    return [
+        [*common, "--env-preset", "paper-train", "--out", train_probe_dir(env, runs)],
+        [*common, "--env-preset", "paper-train", "--randomised",
+         "--seed", str(probe.VALIDATION_SEED), "--params-seed",
+         str(probe.VALIDATION_PARAMS_SEED), "--out", validation_probe_dir(env, runs)],
+        [*common, "--env-preset", "paper-test", "--seed", str(0 + EVAL_SEED_OFFSET),
+         "--batch-size", "50", "--runs", "100", "--baselines", *SCHEDULES,
+         "--reuse-rows", paper_study(env, runs), "--out", test_probe_dir(env, runs)],
+    ]
+
+
+def prepare(env: str, runs: str = RUNS) -> dict:
+    """Record the population study in ``<runs>/population-<env>/config.json`` (the rule,
+    the members, the probes, the best schedule) if new; the record."""
+    from experiments import checkpoint
+    from experiments.resume import git_commit, utc_now
+
+    path = os.path.join(population_dir(env, runs), "config.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    record = {
+        "population": {"env": env, "meta_episodes": META_EPISODES,
+                       "members": {d.format(env=env): list(s) for d, s in MEMBERS.items()},
+                       "ensemble_row": f"META {ENSEMBLE}",
+                       "best_schedule_on_paper_test": BEST_SCHEDULE[env],
+                       "resamples": RESAMPLES},
+        "rule": RULE,
+        "commands": [" ".join(c[1:]) for c in [train_command(env, runs),
+                                                *probe_commands(env, runs)]],
+        "git_commit": git_commit(), "created": utc_now(),
+    }
+    os.makedirs(population_dir(env, runs), exist_ok=True)
+    checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
+    return record
+
+
+def selected_member(env: str, validation_scores: dict) -> int | None:
+    """SELECTED: the seed of the member with the highest mean on V (ties: the lowest
+    seed); None while a member's V row is missing."""
+    rows = member_rows(env)
+    if not all(row in validation_scores for row in rows.values()):
+        return None
+    return max(sorted(rows), key=lambda s: (validation_scores[rows[s]].mean(), -s))
+
+
+def summary(env: str, test_scores: dict, validation_scores: dict) -> dict:
+    """The rule applied to T's scores (and V's for the selection): every member's row,
+    POPULATION, SELECTED and ENSEMBLE, each with its difference to the best schedule and
+    the verdict; None for what is not scored yet."""
+    from experiments.report import hierarchical_bootstrap, mean_se, paired_difference
+
+    rows, best = member_rows(env), BEST_SCHEDULE[env]
+    baseline = test_scores.get(best)
+    verdict = lambda ci: "beats" if ci[0] > 0 else "loses" if ci[1] < 0 else "within noise"
+    out = {"best_schedule": best, "members": {}, "population": None, "selected": None,
+           "ensemble": None}
+    if baseline is None:
+        return out
+    out["best_schedule_score"] = mean_se(baseline)
+    for seed, row in rows.items():
+        if row in test_scores:
+            d = paired_difference(test_scores[row], baseline)
+            out["members"][seed] = {"row": row, "score": mean_se(test_scores[row]),
+                                    "minus_best_schedule": d}
+    if len(out["members"]) == len(rows):
+        scores = np.stack([test_scores[rows[s]] for s in sorted(rows)])
+        level = hierarchical_bootstrap(scores, resamples=RESAMPLES)
+        d = hierarchical_bootstrap(scores, baseline, resamples=RESAMPLES)
+        means = scores.mean(axis=1)
+        out["population"] = {"score": level, "minus_best_schedule": d,
+                             "verdict": verdict(d["ci95"]),
+                             "spread": {"sd": float(means.std(ddof=1)),
+                                        "min": float(means.min()), "max": float(means.max())}}
+    seed = selected_member(env, validation_scores)
+    if seed is not None and seed in out["members"]:
+        chosen = out["members"][seed]
+        out["selected"] = {"seed": seed, "validation": mean_se(validation_scores[rows[seed]]),
+                           **chosen, "verdict": verdict(chosen["minus_best_schedule"]["ci95"])}
+    ensemble = f"META {ENSEMBLE}"
+    if ensemble in test_scores:
+        d = paired_difference(test_scores[ensemble], baseline)
+        out["ensemble"] = {"score": mean_se(test_scores[ensemble]), "minus_best_schedule": d,
+                           "verdict": verdict(d["ci95"])}
+    return out
+
+
+def _scores(probe_dir: str) -> dict:
+    reported = probe.load_report(probe_dir)
+    return reported[0] if reported else {}
+
+
+def report(env: str, runs: str = RUNS) -> str:
+    """``results.md`` / ``results.json`` in ``<runs>/population-<env>`` from the probes'
+    reports; the markdown."""
+    from experiments import checkpoint
+    from experiments.screen import paper_study, validation_probe_dir
+
+    record = prepare(env, runs)
+    result = summary(env, _scores(test_probe_dir(env, runs)),
+                     _scores(validation_probe_dir(env, runs)))
+    paper = _paper_meta(paper_study(env, runs))
+    fmt = lambda d: (f"{d['mean']:+.1f} ± {d['se']:.1f} "
+                     f"[{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]")
+    score = lambda m: f"{m[0]:.1f} ± {m[1]:.1f}"
+    lines = [f"# Population of metareasoners: {env}", "", f"Recorded {record['created']} at "
+             f"commit {record['git_commit']}. The rule, as recorded then:", "",
+             f"> {record['rule']}", "",
+             f"On paper-test (T, n = 100, the Table 1 evaluation seeds); best schedule "
+             f"{result['best_schedule']}"
+             + (f": {score(result['best_schedule_score'])}." if "best_schedule_score" in
+                result else " (not scored yet)."), "",
+             "| row | score on T | minus best schedule on T | verdict |", "|---|---|---|---|"]
+    for seed, m in result["members"].items():
+        lines.append(f"| member seed {seed} (`{m['row']}`) | {score(m['score'])} | "
+                     f"{fmt(m['minus_best_schedule'])} | |")
+    if result["population"]:
+        p = result["population"]
+        lines.append(f"| **population** (mean of members; hierarchical CI) | "
+                     f"{p['score']['mean']:.1f} [{p['score']['ci95'][0]:.1f}, "
+                     f"{p['score']['ci95'][1]:.1f}] | {fmt(p['minus_best_schedule'])} | "
+                     f"{p['verdict']} |")
+    for name in ("selected", "ensemble"):
+        r = result[name]
+        if r:
+            label = (f"**selected** (seed {r['seed']}, best on V: "
+                     f"{score(r['validation'])})" if name == "selected" else "**ensemble**")
+            lines.append(f"| {label} | {score(r['score'])} | "
+                         f"{fmt(r['minus_best_schedule'])} | {r['verdict']} |")
+    if result["population"]:
+        spread = result["population"]["spread"]
+        lines += ["", f"Members' spread on T: SD {spread['sd']:.1f} of their means, from "
+                  f"{spread['min']:.1f} to {spread['max']:.1f}."
+                  + (f" The paper study's single META (2000 meta-episodes, seed 0): "
+                     f"{paper:.1f}, " + _placed(paper, spread) + "." if paper is not None
+                     else "")]
+    lines += ["", "Not scored yet: " + (", ".join(
+        n for n in ("population", "selected", "ensemble") if not result[n]) or "nothing") + "."]
+    text = "\n".join(lines) + "\n"
+    checkpoint.atomic_write_text(os.path.join(population_dir(env, runs), "results.md"), text)
+    checkpoint.atomic_write_text(os.path.join(population_dir(env, runs), "results.json"),
+                                 json.dumps({**record, "result": result,
+                                             "paper_meta_on_test": paper}, indent=2))
+    return text
+
+
+def _paper_meta(study_dir: str) -> float | None:
+    """The paper study's META mean on paper-test (its results.json), None without one."""
+    path = os.path.join(study_dir, "results.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return float(np.mean(json.load(f)["runs"]["META"]["score"]))
+
+
+def _placed(value: float, spread: dict) -> str:
+    if value < spread["min"]:
+        return "below every member"
+    if value > spread["max"]:
+        return "above every member"
+    return "within the members' range"
+
+
+def status(env: str, runs: str = RUNS) -> str:
+    """How far the population study is, read-only: each member's meta-training and
+    each probe's member rows."""
+    from experiments.screen import train_probe_dir, validation_probe_dir
+    from experiments.study import status as study_status
+
+    lines = [f"{population_dir(env, runs)}: {env} population"]
+    for directory in member_dirs(env, runs):
+        if not os.path.exists(os.path.join(directory, "config.json")):
+            lines.append(f"{directory}: not started")
+            continue
+        train = [line for line in study_status(directory).splitlines()[1:]
+                 if not line.startswith(("evaluate ", "report:"))]
+        lines += [f"{directory}: {train[0]}", *train[1:]]
+    wanted = [*member_rows(env).values(), f"META {ENSEMBLE}"]
+    for name, directory in (("P", train_probe_dir(env, runs)),
+                            ("V", validation_probe_dir(env, runs)),
+                            ("T", test_probe_dir(env, runs))):
+        scores = _scores(directory)
+        done = [r for r in wanted if r in scores]
+        lines.append(f"probe {name} ({directory}): {len(done)}/{len(wanted)} rows")
+    return "\n".join(lines)
+
+
+def _shown(command: list[str]) -> str:
+    return " ".join(["python", *command[1:]] if command[0] == sys.executable else command)
+
+
+def main(argv=None) -> int:
+    """The CLI: record the rule, train the new members, run the three probes, report."""
+    from experiments.cli_parsing import run_stages
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.population",
+                                     description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", choices=tuple(BEST_SCHEDULE), required=True)
+    parser.add_argument("--stage", choices=("all", "report", "status"), default="all",
+                        help="all: every step, resumable; report: results.md from the "
+                        "probes; status: how far it is (read-only)")
+    parser.add_argument("--runs-dir", default=RUNS,
+                        help="the directory of the studies and probes (default runs; "
+                        "from a pinned worktree: the main checkout's runs/)")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the commands of the stages, run nothing")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    env, runs = args.env, args.runs_dir
+    if args.stage == "status":
+        print(status(env, runs))
+        return 0
+
+    def stages():
+        if args.stage == "all":
+            for command in [train_command(env, runs), *probe_commands(env, runs)]:
+                print("$ " + _shown(command), flush=True)
+                if not args.dry_run:
+                    subprocess.run(command, check=True)
+        if not args.dry_run:
+            print(report(env, runs), end="")
+
+    if not args.dry_run:
+        prepare(env, runs)
+    return run_stages(stages)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

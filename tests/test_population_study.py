@@ -1,0 +1,103 @@
+"""The population study's statistics and report (`experiments.population`,
+`experiments.report.hierarchical_bootstrap`) on hand-made probe reports: closed-form
+bootstrap spreads, the selection from V, the verdicts, the commands. Nothing is
+compiled."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import population
+from experiments.report import hierarchical_bootstrap
+
+
+def test_hierarchical_bootstrap_counts_the_members_spread():
+    """Members constant over their runs: only the draw of members varies, so the SE is
+    the bootstrap SE of the mean of S values, sqrt(var_0(means) / S)."""
+    means = np.array([-130.0, -120.0, -110.0, -100.0, -90.0])
+    scores = np.repeat(means[:, None], 40, axis=1)
+    level = hierarchical_bootstrap(scores)
+    assert level["mean"] == pytest.approx(-110.0)
+    assert level["se"] == pytest.approx(np.sqrt(means.var() / len(means)), rel=0.03)
+    assert level["ci95"][0] < -110.0 < level["ci95"][1]
+    assert (level["members"], level["n"]) == (5, 40)
+
+
+def test_hierarchical_bootstrap_of_one_member_is_the_runs_bootstrap():
+    runs = np.random.default_rng(1).normal(-120.0, 30.0, 200)
+    level = hierarchical_bootstrap(runs[None])
+    assert level["se"] == pytest.approx(runs.std() / np.sqrt(len(runs)), rel=0.05)
+
+
+def test_hierarchical_bootstrap_pairs_with_a_baseline():
+    """Minus a baseline run by run: runs that share the baseline's noise cancel."""
+    rng = np.random.default_rng(2)
+    baseline = rng.normal(-120.0, 40.0, 100)
+    scores = baseline[None] + np.array([[3.0], [5.0], [7.0]])
+    d = hierarchical_bootstrap(scores, baseline)
+    assert d["mean"] == pytest.approx(5.0)
+    assert 3.0 <= d["ci95"][0] <= d["ci95"][1] <= 7.0  # the runs' noise is gone
+
+
+def _probe(directory, scores):
+    os.makedirs(directory, exist_ok=True)
+    with open(os.path.join(directory, "probe.json"), "w") as f:
+        json.dump({"probe": {}, "scores": {r: list(map(float, s)) for r, s in scores.items()}},
+                  f)
+
+
+def test_report_applies_the_rule(tmp_path):
+    """SELECTED is the best member on V (not on T); each row's verdict follows its CI
+    against the best schedule named in the rule; the rule is recorded first."""
+    env, runs = "acrobot", str(tmp_path)
+    rng = np.random.default_rng(3)
+    schedule = rng.normal(-125.0, 35.0, 100)
+    rows = population.member_rows(env)
+    assert rows == {1: "META base", 2: "META base-seed2", 3: "META members-3-5/seed-3",
+                    4: "META members-3-5/seed-4", 5: "META members-3-5/seed-5"}
+    # Members 1-5 sit 20 below to 20 above the best schedule on T; on V seed 2 is best.
+    test = {row: schedule + 10.0 * (seed - 3) for seed, row in rows.items()}
+    test["META population-ensemble"] = schedule + 30.0
+    test["INC-DEC"] = schedule
+    _probe(population.test_probe_dir(env, runs), test)
+    _probe(os.path.join(runs, "screen-acrobot", "validation"),
+           {row: np.full(32, -100.0 - abs(seed - 2)) for seed, row in rows.items()})
+    text = population.report(env, runs)
+    with open(os.path.join(population.population_dir(env, runs), "results.json")) as f:
+        result = json.load(f)
+    assert result["rule"] == population.RULE
+    summary = result["result"]
+    assert summary["best_schedule"] == "INC-DEC"
+    assert summary["selected"]["seed"] == 2 and summary["selected"]["verdict"] == "loses"
+    assert summary["ensemble"]["verdict"] == "beats"
+    assert summary["population"]["verdict"] == "within noise"  # members -20 ... +20
+    assert summary["population"]["spread"]["min"] == pytest.approx(schedule.mean() - 20)
+    assert "| **selected** (seed 2, best on V: -100.0 ± 0.0) |" in text
+    assert "Not scored yet: nothing." in text
+
+
+def test_report_waits_for_rows_not_scored(tmp_path):
+    text = population.report("mountaincar", str(tmp_path))
+    assert "best schedule K=32 (not scored yet)." in text
+    assert "Not scored yet: population, selected, ensemble." in text
+
+
+def test_the_commands_score_the_table_1_runs():
+    """T scores on paper-test with the Table 1 evaluation seeds (0 + 1_000_003, batches of
+    50, 100 runs) and reuses the paper study's schedule rows; every probe has every member
+    and the ensemble."""
+    train, p, v, t = [population.train_command("acrobot"),
+                      *population.probe_commands("acrobot")]
+    assert train[train.index("--meta.population") + 1] == "3"
+    assert train[train.index("--meta-episodes") + 1] == "500"
+    for command in (p, v, t):
+        assert command[command.index("--ensemble") + 1] == population.ENSEMBLE
+        assert command.count("runs/population-acrobot/members-3-5") == 2
+    assert t[t.index("--seed") + 1] == "1000003" and t[t.index("--batch-size") + 1] == "50"
+    assert t[t.index("--reuse-rows") + 1] == "runs/acrobot-paper-projection"
+    assert "RANDOM" not in t
+    assert v[v.index("--out") + 1] == "runs/screen-acrobot/validation"
