@@ -22,7 +22,7 @@ at fixed horizons, and the terminal rule's recall, from the phase's diagnostics)
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Protocol
 
 import chex
 import jax
@@ -34,7 +34,7 @@ from rlmeta import config_checks as cc
 from rlmeta import tree
 from rlmeta.buffer import BufferState, Transition
 from rlmeta.dqn import DQNConfig, DQNState, epsilon_greedy, linear_schedule, make_dqn
-from rlmeta.dyna import Dyna, PhaseStats, PlanStats
+from rlmeta.dyna import PhaseStats, PlanStats
 from rlmeta.parallel import shard_runs
 
 UP, DOWN, NOOP = 0, 1, 2
@@ -210,6 +210,24 @@ class MetaEpisodes:
     plans: PlanStats  # [B, D] each decision's planning
 
 
+class InnerProcess(Protocol):
+    """What the metareasoner needs of an inner learning process, one run at a time (the
+    trainer `vmap`s): `rlmeta.dyna.Dyna`, Dyna-DQN, the default; or
+    `rlmeta.testbed.Testbed`, a synthetic process whose optimal meta-policy is known.
+
+    ``config`` has ``num_phases`` (the decisions), ``total_steps``,
+    ``max_rollout_length``, ``final_eval_episodes`` and ``diagnostics``; ``init(key,
+    env_params) -> state``; ``phase(state) -> (state, PhaseStats)``; ``plan(state, K) ->
+    (state, PlanStats)``; ``evaluate(state, key, num_episodes) -> score``.
+    """
+
+    config: Any
+    init: Callable
+    phase: Callable
+    plan: Callable
+    evaluate: Callable
+
+
 class MetaTrainer(NamedTuple):
     """The metareasoner's pure functions (see `make_meta_trainer`)."""
 
@@ -223,9 +241,10 @@ class MetaTrainer(NamedTuple):
     play_per_run_params: Callable
 
 
-def make_meta_trainer(dyna: Dyna, config: MetaConfig, episode_limit: int,
+def make_meta_trainer(dyna: InnerProcess, config: MetaConfig, episode_limit: int,
                       mesh=None, ensemble: bool = False) -> MetaTrainer:
-    """The metareasoner over inner runs of ``dyna`` (``episode_limit``: env step limit).
+    """The metareasoner over inner runs of ``dyna`` (``episode_limit``: env step limit),
+    a Dyna-DQN (`rlmeta.dyna.make_dyna`) or any `InnerProcess` (`rlmeta.testbed`).
 
     With a ``mesh`` (`rlmeta.parallel.batch_mesh`) the B inner runs are split over its
     devices; the meta-DQN itself is small and runs replicated.

@@ -1,0 +1,328 @@
+"""A synthetic inner process with a known answer (issue 57): can the metareasoner find a
+policy that beats every schedule, at a given noise, in a given number of meta-episodes?
+
+It offers what the metareasoner sees of a Dyna-DQN run (`InnerProcess` in `rlmeta.meta`):
+``init``, ``phase`` (the statistics the meta-state is made of), ``plan`` with K, and
+``evaluate`` (the final score), pure JAX, microseconds per phase, `vmap`ped by the
+caller; so `rlmeta.meta.make_meta_trainer` trains on it unmodified, through the code
+path of a study. Its learning process:
+
+- a hidden model quality ``q`` in ``0 .. Q-1`` per run, uniform at the start, that moves
+  one level up or down with probability ``drift`` each after every phase (it stays at the
+  ends), so the stationary distribution stays uniform;
+- the meta-state's model-error feature reveals it: ``return_error = error_level(q)`` plus
+  ``reveal_noise`` (0 by default: then the optimum below is exact);
+- the agent's skill (its true mean return) starts at ``start_return``; each phase adds
+  ``base_gain`` (model-free learning), ``learning_noise`` (a random walk: the
+  run-to-run spread of the final score), and the gain of the previous planning,
+  ``planning_gain(K, q, t) = -curvature * (log2(1 + K) - center(q, t))**2`` with
+  ``center(q, t) = center_start + center_step * q + center_trend * t / (D - 1)``: the
+  best K rises with the model's quality, and drifts over the run;
+- J, the phase's mean return (the meta-state's third feature, and the meta-rewards' J
+  differences), is the skill plus ``j_noise`` (the per-phase measurement noise);
+- the score is the skill after the last planning's gain (a final evaluation without
+  measurement noise).
+
+So a closed-loop policy that reads q from the meta-state beats every open-loop schedule,
+by a margin `optimum` computes exactly (dynamic programming over decision, K and q;
+checked against exhaustive search in tests/test_testbed.py), beside `schedule_value`
+(any fixed K sequence: the paper's schedules) and `best_open_loop` (the best K sequence
+that does not look at the run). Noise leaves these expectations unchanged: it only makes
+them harder to learn. The defaults are calibrated to the committed Acrobot studies
+(`experiments.testbed`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from rlmeta import config_checks as cc
+from rlmeta.dyna import DIAGNOSTIC_FIELDS, PhaseStats, PlanStats
+
+
+@dataclasses.dataclass(frozen=True)
+class TestbedConfig:
+    """The testbed's static shape (what `rlmeta.meta.make_meta_trainer` reads of an inner
+    config), defaults Acrobot's: 12 decisions of 10k steps, K capped at 32, 500-step
+    episodes (J's scale in the meta-state)."""
+
+    __test__ = False  # not a pytest test class, despite its name
+
+    num_phases: int = 12
+    phase_steps: int = 10_000
+    max_rollout_length: int = 32
+    episode_limit: int = 500
+    quality_levels: int = 5
+    final_eval_episodes: int = 1  # the score is exact: one "episode" (unused count)
+    diagnostics: bool = False  # no model diagnostics: the paper's meta-state only
+
+    def __post_init__(self):
+        cc.check_count("testbed.num_phases", self.num_phases, 2)
+        cc.check_count("testbed.phase_steps", self.phase_steps)
+        cc.check_count("testbed.max_rollout_length", self.max_rollout_length)
+        cc.check_count("testbed.episode_limit", self.episode_limit)
+        cc.check_count("testbed.quality_levels", self.quality_levels)
+
+    @property
+    def total_steps(self) -> int:
+        """N: the real-step budget the meta-state's first feature counts down."""
+        return self.num_phases * self.phase_steps
+
+
+@struct.dataclass
+class TestbedParams:
+    """Every number of the testbed's learning process, a leaf (so it perturbs and
+    `vmap`s as env params do). Returns and gains in J's units (episode return)."""
+
+    __test__ = False
+
+    start_return: jax.Array = -480.0
+    base_gain: jax.Array = 30.0
+    curvature: jax.Array = 2.0
+    center_start: jax.Array = 0.0
+    center_step: jax.Array = 1.0
+    center_trend: jax.Array = 0.0
+    drift: jax.Array = 0.1
+    error_level_step: jax.Array = 40.0  # return_error = -(Q - 1 - q) * this
+    reveal_noise: jax.Array = 0.0
+    j_noise: jax.Array = 10.0
+    learning_noise: jax.Array = 10.0
+
+
+@struct.dataclass
+class TestbedState:
+    """One run: its params, key, decision count, quality, skill and the pending planning
+    gain (as a Dyna run's state carries its env params)."""
+
+    params: TestbedParams
+    key: jax.Array
+    phase: jax.Array  # int32 phases done
+    quality: jax.Array  # int32 in [0, Q)
+    skill: jax.Array  # float32 true mean return
+    pending_gain: jax.Array  # float32 the last planning's gain, added by the next phase
+
+
+def center(params: TestbedParams, quality, decision, num_phases: int):
+    """The best log2(1 + K) for ``quality`` at ``decision`` (0-based)."""
+    trend = params.center_trend * decision / (num_phases - 1)
+    return params.center_start + params.center_step * quality + trend
+
+
+def planning_gain(params: TestbedParams, rollout_length, quality, decision, num_phases: int,
+                  xp=jnp):
+    """The skill a planning with K = ``rollout_length`` adds at ``decision`` (0-based)
+    for a model of ``quality``: ``-curvature * (log2(1 + K) - center)**2`` (``xp``: jnp,
+    or numpy for the exact computations)."""
+    x = xp.log2(1.0 + xp.asarray(rollout_length, xp.float64 if xp is np else xp.float32))
+    return -params.curvature * (x - center(params, quality, decision, num_phases)) ** 2
+
+
+class Testbed(NamedTuple):
+    """The inner process's pure functions (`make_testbed`): the protocol of
+    `rlmeta.meta.InnerProcess`, plus ``run`` (a whole run under a K schedule)."""
+
+    __test__ = False
+
+    init: Callable  # (key, params) -> TestbedState (phase 1 not yet taken)
+    phase: Callable  # (state) -> (state, PhaseStats)
+    plan: Callable  # (state, K) -> (state, PlanStats)
+    evaluate: Callable  # (state, key, num_episodes) -> score
+    run: Callable  # (key, params, ks [D]) -> (state, PhaseStats [D], PlanStats [D], score)
+    config: TestbedConfig
+
+
+def make_testbed(config: TestbedConfig = TestbedConfig()) -> Testbed:
+    """The testbed's functions over one run (the caller `vmap`s and jits)."""
+    q_max = config.quality_levels - 1
+    cap = config.max_rollout_length
+    d = config.num_phases
+
+    def init(key, params: TestbedParams) -> TestbedState:
+        """A fresh run: its quality drawn uniformly, skill at the start, no phase yet."""
+        key, k_quality = jax.random.split(key)
+        params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+        return TestbedState(
+            params=params, key=key, phase=jnp.zeros((), jnp.int32),
+            quality=jax.random.randint(k_quality, (), 0, config.quality_levels),
+            skill=params.start_return, pending_gain=jnp.zeros((), jnp.float32))
+
+    def phase(state: TestbedState):
+        """One phase: (after a planning) the quality moves, the skill learns; J and the
+        model-error feature are reported."""
+        p = state.params
+        key, k_move, k_learn, k_j, k_reveal = jax.random.split(state.key, 5)
+        first = state.phase == 0
+        move = jax.random.uniform(k_move)
+        step = jnp.where(move < p.drift, -1, jnp.where(move < 2 * p.drift, 1, 0))
+        quality = jnp.where(first, state.quality,
+                            jnp.clip(state.quality + step, 0, q_max)).astype(jnp.int32)
+        learned = p.base_gain + state.pending_gain + p.learning_noise * jax.random.normal(k_learn)
+        skill = jnp.where(first, state.skill, state.skill + learned)
+        j = skill + p.j_noise * jax.random.normal(k_j)
+        error = -(q_max - quality) * p.error_level_step + p.reveal_noise * jax.random.normal(
+            k_reveal)
+        stats = _phase_stats((state.phase + 1) * config.phase_steps, j, error)
+        return state.replace(key=key, phase=state.phase + 1, quality=quality, skill=skill,
+                             pending_gain=jnp.zeros((), jnp.float32)), stats
+
+    def plan(state: TestbedState, rollout_length):
+        """The planning after the phase just taken: its gain, added by the next phase
+        (or the final evaluation)."""
+        k = jnp.clip(jnp.asarray(rollout_length, jnp.int32), 0, cap)
+        gain = planning_gain(state.params, k, state.quality, state.phase - 1, d)
+        stats = PlanStats(rollout_length=k, synthetic_updates=jnp.zeros((), jnp.int32),
+                          ended_terminal=jnp.zeros((), jnp.int32),
+                          ended_length=jnp.zeros((), jnp.int32),
+                          unit_circle_error=jnp.float32(jnp.nan),
+                          out_of_bounds=jnp.float32(jnp.nan))
+        return state.replace(pending_gain=gain.astype(jnp.float32)), stats
+
+    def evaluate(state: TestbedState, key, num_episodes: int = 1):
+        """The score: the skill after the last planning's gain and a last step of learning
+        noise (``key``'s draw); ``num_episodes`` is unused (the score is exact)."""
+        del num_episodes
+        p = state.params
+        return (state.skill + p.base_gain + state.pending_gain
+                + p.learning_noise * jax.random.normal(key)).astype(jnp.float32)
+
+    def run(key, params: TestbedParams, rollout_lengths):
+        """A whole run under the K schedule ``rollout_lengths [D]``, as `Dyna.run`."""
+        k_init, k_eval = jax.random.split(key)
+
+        def decision(state, k):
+            state, stats = phase(state)
+            state, planned = plan(state, k)
+            return state, (stats, planned)
+
+        state, (stats, plans) = jax.lax.scan(decision, init(k_init, params),
+                                             jnp.asarray(rollout_lengths, jnp.int32))
+        return state, stats, plans, evaluate(state, k_eval)
+
+    return Testbed(init=init, phase=phase, plan=plan, evaluate=evaluate, run=run,
+                   config=config)
+
+
+def _phase_stats(step, j, return_error) -> PhaseStats:
+    z = jnp.zeros((), jnp.float32)
+    nan = jnp.float32(jnp.nan)
+    return PhaseStats(step=jnp.asarray(step, jnp.int32), num_episodes=z, mean_return=j,
+                      mean_length=z, return_error=jnp.asarray(return_error, jnp.float32),
+                      length_error=z, eval_return=j, model_epochs=z, model_validation_loss=z,
+                      real_updates=z, finite=jnp.bool_(True),
+                      **{f: nan for f in DIAGNOSTIC_FIELDS})
+# ---------------------------------------------------------------------------------------
+# The exact answers (numpy, float64): what a policy can expect to gain from planning.
+
+
+def quality_transition(config: TestbedConfig, params: TestbedParams) -> np.ndarray:
+    """``[Q, Q]``: P(quality after a phase | before): one level down or up with
+    probability ``drift`` each, staying put at the ends (doubly stochastic)."""
+    q = config.quality_levels
+    drift = float(params.drift)
+    t = np.zeros((q, q))
+    for i in range(q):
+        t[i, max(i - 1, 0)] += drift
+        t[i, min(i + 1, q - 1)] += drift
+        t[i, i] += 1.0 - 2 * drift
+    return t
+
+
+def next_rollout_lengths(config: TestbedConfig) -> np.ndarray:
+    """``[K + 1, 3]``: the K that UP, DOWN, NOOP lead to from each K in ``0 .. cap``
+    (`rlmeta.meta.apply_action`)."""
+    from rlmeta.meta import NUM_META_ACTIONS, apply_action
+
+    ks = jnp.arange(config.max_rollout_length + 1)
+    return np.stack([np.asarray(apply_action(ks, a, config.max_rollout_length))
+                     for a in range(NUM_META_ACTIONS)], axis=1)
+
+
+def gain_table(config: TestbedConfig, params: TestbedParams) -> np.ndarray:
+    """``[D, K + 1, Q]``: `planning_gain` at each decision, K and quality."""
+    d, cap, q = config.num_phases, config.max_rollout_length, config.quality_levels
+    t, k, level = np.meshgrid(np.arange(d), np.arange(cap + 1), np.arange(q), indexing="ij")
+    numpy_params = jax.tree.map(lambda x: np.float64(x), params)
+    return planning_gain(numpy_params, k, level, t, d, xp=np)
+
+
+def quality_distribution(config: TestbedConfig, params: TestbedParams) -> np.ndarray:
+    """``[D, Q]``: P(quality at decision t), uniform at the start."""
+    q = config.quality_levels
+    step = quality_transition(config, params)
+    out = [np.full(q, 1.0 / q)]
+    for _ in range(config.num_phases - 1):
+        out.append(out[-1] @ step)
+    return np.stack(out)
+
+
+class Optimum(NamedTuple):
+    """The optimal meta-policy (`optimum`)."""
+
+    value: float  # expected total planning gain from K = 0, the quality unknown before phase 1
+    actions: np.ndarray  # [D, K + 1, Q] int: the optimal meta-action at each (t, K_prev, q)
+    values: np.ndarray  # [D + 1, K + 1, Q]: the optimal value to go
+
+
+def optimum(config: TestbedConfig, params: TestbedParams) -> Optimum:
+    """The best closed-loop meta-policy, exactly: dynamic programming over the decision
+    t, the K before it and the model's quality q (which the meta-state's model-error
+    feature shows; with ``reveal_noise`` > 0 this is an upper bound on what a policy of
+    the meta-state can reach)."""
+    d, cap, q = config.num_phases, config.max_rollout_length, config.quality_levels
+    gains, moves = gain_table(config, params), next_rollout_lengths(config)
+    step = quality_transition(config, params)
+    values = np.zeros((d + 1, cap + 1, q))
+    actions = np.zeros((d, cap + 1, q), np.int64)
+    for t in reversed(range(d)):
+        after = values[t + 1] @ step.T  # [K, q]: E over the next quality, given q now
+        # choice[k, a, q]: gain of the K that action a leads to, plus what follows
+        choice = gains[t][moves] + after[moves]
+        actions[t] = np.argmax(choice, axis=1)
+        values[t] = np.max(choice, axis=1)
+    value = float(np.mean(values[0, 0]))  # K = 0 before decision 1, q uniform
+    return Optimum(value=value, actions=actions, values=values)
+
+
+def schedule_value(config: TestbedConfig, params: TestbedParams, rollout_lengths) -> float:
+    """The expected total planning gain of a fixed K sequence ``[D]`` (a schedule)."""
+    ks = np.clip(np.asarray(rollout_lengths, np.int64), 0, config.max_rollout_length)
+    gains, dist = gain_table(config, params), quality_distribution(config, params)
+    return float(sum(gains[t, k] @ dist[t] for t, k in enumerate(ks)))
+
+
+def best_open_loop(config: TestbedConfig, params: TestbedParams) -> tuple[float, np.ndarray]:
+    """``(value, K [D])`` of the best K sequence that does not look at the run: at each
+    decision the K with the highest expected gain (any K in ``0 .. cap``)."""
+    expected = np.einsum("tkq,tq->tk", gain_table(config, params),
+                         quality_distribution(config, params))
+    ks = np.argmax(expected, axis=1)
+    return float(expected[np.arange(config.num_phases), ks].sum()), ks
+
+
+def expected_score(config: TestbedConfig, params: TestbedParams, planning: float) -> float:
+    """The expected final score of a policy whose expected total planning gain is
+    ``planning``: the start, D phases of model-free learning, and the planning."""
+    return float(params.start_return) + config.num_phases * float(params.base_gain) + planning
+
+
+def answers(config: TestbedConfig, params: TestbedParams) -> dict:
+    """The known answer of a testbed: the expected score of the optimum, of the best
+    open-loop K sequence, and of each of the paper's schedules; the best of those and
+    the gap from it to the optimum."""
+    from rlmeta import schedules
+
+    score = lambda planning: expected_score(config, params, planning)
+    paper = {name: score(schedule_value(config, params, np.asarray(schedules.rollout_lengths(
+        name, config.num_phases, config.max_rollout_length)))) for name in schedules.SCHEDULES}
+    best = max(paper, key=paper.get)
+    open_loop, ks = best_open_loop(config, params)
+    best_score = optimum(config, params).value
+    return {"optimum": score(best_score), "open_loop": score(open_loop),
+            "open_loop_rollout_lengths": ks.tolist(), "schedules": paper,
+            "best_schedule": best, "gap": score(best_score) - paper[best]}

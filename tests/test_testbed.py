@@ -1,0 +1,120 @@
+"""The synthetic inner process with a known answer (`rlmeta.testbed`): its optimum against
+an exhaustive search, its expectations against simulation, its runs' determinism and
+vmap-invariance, and the metareasoner training on it through a study's code path."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rlmeta import schedules
+from rlmeta import testbed as tb
+from rlmeta.meta import MetaConfig, make_meta_trainer
+
+TINY = tb.TestbedConfig(num_phases=4, max_rollout_length=4, quality_levels=3)
+TINY_PARAMS = tb.TestbedParams(curvature=3.0, center_start=0.2, center_step=1.1,
+                               center_trend=-0.8, drift=0.2)
+
+
+def _expectimax(config, params, t, k, quality):
+    """The best expected planning gain to go over the whole tree of histories: every
+    meta-action at every node and every quality move, nothing merged (so a policy may
+    look at the whole history; the optimum must not gain from it)."""
+    if t == config.num_phases:
+        return 0.0
+    moves = tb.next_rollout_lengths(config)[k]
+    step = tb.quality_transition(config, params)
+    numpy_params = jax.tree.map(np.float64, params)
+    best = -np.inf
+    for next_k in moves:
+        gain = float(tb.planning_gain(numpy_params, int(next_k), quality, t,
+                                      config.num_phases, xp=np))
+        after = sum(p * _expectimax(config, params, t + 1, int(next_k), q)
+                    for q, p in enumerate(step[quality]) if p > 0)
+        best = max(best, gain + after)
+    return best
+
+
+def test_optimum_equals_exhaustive_search():
+    exact = tb.optimum(TINY, TINY_PARAMS)
+    searched = np.mean([_expectimax(TINY, TINY_PARAMS, 0, 0, q)
+                        for q in range(TINY.quality_levels)])
+    assert exact.value == pytest.approx(searched, abs=1e-9)
+    # It looks at the run: it beats the best K sequence that does not.
+    assert exact.value > tb.best_open_loop(TINY, TINY_PARAMS)[0] + 0.1
+
+
+def _simulate(config, params, policy, runs=4096, seed=0):
+    """Mean score of ``runs`` testbed runs under ``policy(t, K, quality) -> K``
+    (numpy, reading the run's true quality), played step by step."""
+    testbed = tb.make_testbed(config)
+    init, phase, plan, evaluate = (jax.jit(jax.vmap(f)) for f in (
+        testbed.init, testbed.phase, testbed.plan,
+        lambda s, key: testbed.evaluate(s, key, 1)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), runs)
+    state = init(keys, jax.tree.map(lambda x: jnp.full((runs,), x), params))
+    k = np.zeros(runs, np.int64)
+    for t in range(config.num_phases):
+        state, _ = phase(state)
+        k = policy(t, k, np.asarray(state.quality))
+        state, _ = plan(state, jnp.asarray(k, jnp.int32))
+    return np.asarray(evaluate(state, jax.random.split(jax.random.PRNGKey(seed + 1), runs)))
+
+
+def test_simulation_matches_the_expectations_without_noise():
+    """With no J, learning or reveal noise a run's score is fixed by its quality path:
+    the optimal policy's and each schedule's mean over runs match their exact values."""
+    quiet = TINY_PARAMS.replace(j_noise=0.0, learning_noise=0.0)
+    exact = tb.optimum(TINY, quiet)
+    moves = tb.next_rollout_lengths(TINY)
+    optimal = lambda t, k, q: moves[k, exact.actions[t, k, q]]
+    scores = _simulate(TINY, quiet, optimal)
+    se = scores.std() / np.sqrt(len(scores))
+    assert abs(scores.mean() - tb.expected_score(TINY, quiet, exact.value)) < 4 * se + 1e-3
+    for name in ("K=0", "INC-DEC"):
+        ks = np.asarray(schedules.rollout_lengths(name, TINY.num_phases, TINY.max_rollout_length))
+        scores = _simulate(TINY, quiet, lambda t, k, q: np.full_like(k, ks[t]))
+        want = tb.expected_score(TINY, quiet, tb.schedule_value(TINY, quiet, ks))
+        assert abs(scores.mean() - want) < 4 * scores.std() / np.sqrt(len(scores)) + 1e-3
+
+
+def test_answers_order_and_defaults():
+    """The optimum beats the best open-loop sequence, which beats (or ties) every paper
+    schedule, and the gap is what the report divides by."""
+    config, params = tb.TestbedConfig(), tb.TestbedParams()
+    known = tb.answers(config, params)
+    assert known["optimum"] > known["open_loop"] >= max(known["schedules"].values())
+    assert known["gap"] == pytest.approx(known["optimum"]
+                                         - known["schedules"][known["best_schedule"]])
+
+
+def test_runs_are_deterministic_vmap_invariant_and_independent():
+    testbed = tb.make_testbed(TINY)
+    ks = jnp.array([0, 1, 2, 3])
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    batch = jax.tree.map(lambda x: jnp.full((8,), x), TINY_PARAMS)
+    _, stats, plans, scores = jax.jit(jax.vmap(testbed.run, in_axes=(0, 0, None)))(
+        keys, batch, ks)
+    _, alone_stats, _, alone = jax.jit(testbed.run)(keys[5], TINY_PARAMS, ks)
+    assert float(scores[5]) == float(alone)
+    np.testing.assert_array_equal(stats.mean_return[5], alone_stats.mean_return)
+    np.testing.assert_array_equal(plans.rollout_length[0], ks)
+    assert len(np.unique(np.asarray(scores))) == 8  # every seed its own run
+
+
+def test_the_metareasoner_trains_on_the_testbed():
+    """`make_meta_trainer` with the paper's MetaConfig plays and learns on the testbed as
+    on Dyna-DQN: its meta-state reads the testbed's J and model-error statistics."""
+    config = tb.TestbedConfig()
+    testbed = tb.make_testbed(config)
+    trainer = make_meta_trainer(testbed, MetaConfig(), config.episode_limit)
+    meta = trainer.init(jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), 10)
+    play = jax.jit(trainer.play)
+    learned, episodes = play(meta, keys, tb.TestbedParams(), 1.0, True)
+    assert episodes.score.shape == (10,) and episodes.rollout_lengths.shape == (10, 12)
+    assert int(learned.episodes) == 10 and int(learned.agent.num_updates) == 10 * 12 * 10
+    np.testing.assert_allclose(np.sum(episodes.rewards, axis=1),
+                               episodes.score - episodes.stats.mean_return[:, 0], rtol=1e-5)
