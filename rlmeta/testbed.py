@@ -20,16 +20,17 @@ path of a study. Its learning process:
   best K rises with the model's quality, and drifts over the run;
 - J, the phase's mean return (the meta-state's third feature, and the meta-rewards' J
   differences), is the skill plus ``j_noise`` (the per-phase measurement noise);
-- the score is the skill after the last planning's gain (a final evaluation without
-  measurement noise).
+- the score is the skill after the last planning's gain plus ``outcome_noise``, the
+  final evaluation's own spread (in the studies the final score strays from the last
+  phase's J by an SD of ~35 on Acrobot): the last meta-reward is the noisiest.
 
 So a closed-loop policy that reads q from the meta-state beats every open-loop schedule,
 by a margin `optimum` computes exactly (dynamic programming over decision, K and q;
 checked against exhaustive search in tests/test_testbed.py), beside `schedule_value`
 (any fixed K sequence: the paper's schedules) and `best_open_loop` (the best K sequence
 that does not look at the run). Noise leaves these expectations unchanged: it only makes
-them harder to learn. The defaults are calibrated to the committed Acrobot studies
-(`experiments.testbed`).
+them harder to learn. `experiments.testbed` calibrates the params to a committed study;
+the defaults here are only a sensible shape.
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ class TestbedParams:
     reveal_noise: jax.Array = 0.0
     j_noise: jax.Array = 10.0
     learning_noise: jax.Array = 10.0
+    outcome_noise: jax.Array = 30.0
 
 
 @struct.dataclass
@@ -184,12 +186,15 @@ def make_testbed(config: TestbedConfig = TestbedConfig()) -> Testbed:
         return state.replace(pending_gain=gain.astype(jnp.float32)), stats
 
     def evaluate(state: TestbedState, key, num_episodes: int = 1):
-        """The score: the skill after the last planning's gain and a last step of learning
-        noise (``key``'s draw); ``num_episodes`` is unused (the score is exact)."""
+        """The score: the skill after the last planning's gain and a last step of
+        learning, plus the final evaluation's own ``outcome_noise`` (``key``'s draws);
+        ``num_episodes`` is unused."""
         del num_episodes
         p = state.params
+        k_learn, k_outcome = jax.random.split(key)
         return (state.skill + p.base_gain + state.pending_gain
-                + p.learning_noise * jax.random.normal(key)).astype(jnp.float32)
+                + p.learning_noise * jax.random.normal(k_learn)
+                + p.outcome_noise * jax.random.normal(k_outcome)).astype(jnp.float32)
 
     def run(key, params: TestbedParams, rollout_lengths):
         """A whole run under the K schedule ``rollout_lengths [D]``, as `Dyna.run`."""

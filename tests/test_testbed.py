@@ -66,7 +66,7 @@ def _simulate(config, params, policy, runs=4096, seed=0):
 def test_simulation_matches_the_expectations_without_noise():
     """With no J, learning or reveal noise a run's score is fixed by its quality path:
     the optimal policy's and each schedule's mean over runs match their exact values."""
-    quiet = TINY_PARAMS.replace(j_noise=0.0, learning_noise=0.0)
+    quiet = TINY_PARAMS.replace(j_noise=0.0, learning_noise=0.0, outcome_noise=0.0)
     exact = tb.optimum(TINY, quiet)
     moves = tb.next_rollout_lengths(TINY)
     optimal = lambda t, k, q: moves[k, exact.actions[t, k, q]]
@@ -118,3 +118,70 @@ def test_the_metareasoner_trains_on_the_testbed():
     assert int(learned.episodes) == 10 and int(learned.agent.num_updates) == 10 * 12 * 10
     np.testing.assert_allclose(np.sum(episodes.rewards, axis=1),
                                episodes.score - episodes.stats.mean_return[:, 0], rtol=1e-5)
+
+
+def test_policies_replay_a_metareasoners_own_runs():
+    """`experiments.testbed.policy_scores` plays the runs `MetaTrainer.play` plays from
+    the same run keys: replaying a metareasoner's own K choices gives its scores exactly
+    (so the optimum and the schedules are scored on META's very runs)."""
+    from experiments.testbed import policy_scores
+
+    config = tb.TestbedConfig(num_phases=6)
+    params = tb.TestbedParams()
+    trainer = make_meta_trainer(tb.make_testbed(config), MetaConfig(), config.episode_limit)
+    keys = jax.random.split(jax.random.PRNGKey(4), 16)
+    episodes = jax.jit(trainer.play)(trainer.init(jax.random.PRNGKey(5)), keys, params,
+                                     0.5, False)[1]
+    ks = np.asarray(episodes.rollout_lengths)
+    replayed = policy_scores(config, params, keys, lambda t, k, q: ks[:, t])
+    np.testing.assert_array_equal(replayed, np.asarray(episodes.score))
+
+
+def _fake_study(directory, config, params, runs=400):
+    """A study directory (results.json, phases.csv) of the testbed's own runs under the
+    six schedules."""
+    import csv
+    import json
+    import os
+
+    testbed = tb.make_testbed(config)
+    play = jax.jit(jax.vmap(testbed.run, in_axes=(0, None, None)))
+    os.makedirs(directory, exist_ok=True)
+    results, lines = {}, []
+    for i, row in enumerate(schedules.SCHEDULES):
+        ks = schedules.rollout_lengths(row, config.num_phases, config.max_rollout_length)
+        _, stats, _, score = play(jax.random.split(jax.random.PRNGKey(i), runs), params, ks)
+        results[row] = {"score": np.asarray(score).tolist()}
+        j = np.asarray(stats.mean_return)
+        lines += [{"approach": row, "run": r, "phase": t + 1, "mean_return": j[r, t]}
+                  for r in range(runs) for t in range(config.num_phases)]
+    with open(os.path.join(directory, "results.json"), "w") as f:
+        json.dump({"runs": results}, f)
+    with open(os.path.join(directory, "phases.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, ["approach", "run", "phase", "mean_return"])
+        writer.writeheader()
+        writer.writerows(lines)
+
+
+def test_calibration_recovers_the_noise_of_the_testbeds_own_runs(tmp_path):
+    """The moment fit (`experiments.testbed.fit_noise`) on runs of a testbed with known
+    noise finds that noise; the effect fit reproduces the schedules' means."""
+    from experiments import testbed as et
+
+    config = tb.TestbedConfig(episode_limit=200)
+    truth = tb.TestbedParams(start_return=-200.0, base_gain=12.0, curvature=0.5,
+                             center_start=1.0, center_step=0.5, center_trend=0.5,
+                             j_noise=6.0, learning_noise=9.0, outcome_noise=30.0)
+    _fake_study(str(tmp_path), config, truth)
+    record = et.calibrate(str(tmp_path), config)
+    for name in ("j_noise", "learning_noise", "outcome_noise"):
+        assert record["noise"][name] == pytest.approx(float(getattr(truth, name)), rel=0.15)
+    moments = record["moments"]
+    for row, residual in record["fit_residuals"].items():  # within the means' sampling error
+        se = np.hypot(moments[row]["sd"], moments["K=0"]["sd"]) / np.sqrt(moments[row]["n"])
+        assert abs(residual) < 3 * se, row
+    fitted = tb.TestbedParams(**record["params"])
+    for row, m in record["moments"].items():  # fitted exact means vs. the runs' means
+        ks = schedules.rollout_lengths(row, config.num_phases, config.max_rollout_length)
+        exact = tb.expected_score(config, fitted, tb.schedule_value(config, fitted, ks))
+        assert exact == pytest.approx(m["mean"], abs=4 * m["sd"] / np.sqrt(m["n"]) + 1.0)
