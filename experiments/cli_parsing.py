@@ -251,3 +251,29 @@ def run_stages(stages, *, bad_input: int = 2) -> int:
     except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 (exit_status re-raises bugs)
         return exit_status(e, bad_input=bad_input)
     return 0
+
+
+def orchestrator_parser(prog: str, doc: str, written: str):
+    """The argument parser of a CLI that runs other commands in order (the screen, the
+    population study): ``--env``, ``--stage all / report / status``, ``--runs-dir``,
+    ``--dry-run``; ``written`` names the report the report stage writes."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
+    parser.add_argument("--env", choices=("acrobot", "mountaincar"), required=True)
+    parser.add_argument("--stage", choices=("all", "report", "status"), default="all",
+                        help=f"all: every step, resumable; report: {written} from the "
+                        "probes; status: how far it is (read-only)")
+    parser.add_argument("--runs-dir", default="runs",
+                        help="the directory of the studies and probes (default runs; "
+                        "from a pinned worktree: the main checkout's runs/)")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print the commands of the stages, run nothing")
+    return parser
+
+
+def shown(command: list[str]) -> str:
+    """A command as a user would type it (``python`` for this interpreter)."""
+    import sys
+
+    return " ".join(["python", *command[1:]] if command[0] == sys.executable else command)

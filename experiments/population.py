@@ -34,7 +34,6 @@ each against the best schedule.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -316,25 +315,11 @@ def status(env: str, runs: str = RUNS) -> str:
     return "\n".join(lines)
 
 
-def _shown(command: list[str]) -> str:
-    return " ".join(["python", *command[1:]] if command[0] == sys.executable else command)
-
-
 def main(argv=None) -> int:
     """The CLI: record the rule, train the new members, run the three probes, report."""
-    from experiments.cli_parsing import run_stages
+    from experiments.cli_parsing import orchestrator_parser, run_stages, shown
 
-    parser = argparse.ArgumentParser(prog="python -m experiments.population",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", choices=tuple(BEST_SCHEDULE), required=True)
-    parser.add_argument("--stage", choices=("all", "report", "status"), default="all",
-                        help="all: every step, resumable; report: results.md from the "
-                        "probes; status: how far it is (read-only)")
-    parser.add_argument("--runs-dir", default=RUNS,
-                        help="the directory of the studies and probes (default runs; "
-                        "from a pinned worktree: the main checkout's runs/)")
-    parser.add_argument("--dry-run", action="store_true",
-                        help="print the commands of the stages, run nothing")
+    parser = orchestrator_parser("python -m experiments.population", __doc__, "results.md")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     env, runs = args.env, args.runs_dir
     if args.stage == "status":
@@ -344,7 +329,7 @@ def main(argv=None) -> int:
     def stages():
         if args.stage == "all":
             for command in [train_command(env, runs), *probe_commands(env, runs)]:
-                print("$ " + _shown(command), flush=True)
+                print("$ " + shown(command), flush=True)
                 if not args.dry_run:
                     subprocess.run(command, check=True)
         if not args.dry_run:

@@ -41,7 +41,6 @@ pinned worktree (docs/studies.md), with the command the report prints.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -50,6 +49,7 @@ import sys
 import numpy as np
 
 from experiments import probe
+from experiments.cli_parsing import shown
 from experiments.probe import RANDOM, SCHEDULES
 
 META_EPISODES = 500
@@ -287,7 +287,7 @@ def report(env: str, runs: str = RUNS) -> str:
         lines += ["", "The winner's study (2000 meta-episodes, META only, the paper study's "
                   "evaluation seeds), from a worktree pinned at one commit, then its report "
                   "against the paper study:", "", "```bash",
-                  *map(_shown, winner_commands(env, result["winner"],
+                  *map(shown, winner_commands(env, result["winner"],
                                                result["helping_factors"], runs)), "```"]
     text = "\n".join(lines) + "\n"
     checkpoint.atomic_write_text(os.path.join(screen_dir(env, runs), "screen.md"), text)
@@ -347,13 +347,8 @@ def status(env: str, runs: str = RUNS) -> str:
     return "\n".join(lines)
 
 
-def _shown(command: list[str]) -> str:
-    """A command as a user would type it (``python`` for this interpreter)."""
-    return " ".join(["python", *command[1:]] if command[0] == sys.executable else command)
-
-
 def _run(command: list[str], dry_run: bool) -> None:
-    print("$ " + _shown(command), flush=True)
+    print("$ " + shown(command), flush=True)
     if not dry_run:
         subprocess.run(command, check=True)
 
@@ -361,19 +356,9 @@ def _run(command: list[str], dry_run: bool) -> None:
 def main(argv=None) -> int:
     """The CLI: record the screen, train and score the single-factor cells, then the
     combination if the rule asks for it, and report."""
-    from experiments.cli_parsing import run_stages
+    from experiments.cli_parsing import orchestrator_parser, run_stages
 
-    parser = argparse.ArgumentParser(prog="python -m experiments.screen",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("--env", choices=("acrobot", "mountaincar"), required=True)
-    parser.add_argument("--stage", choices=("all", "report", "status"), default="all",
-                        help="all: every step, resumable; report: screen.md from the "
-                        "probes; status: how far it is (read-only)")
-    parser.add_argument("--runs-dir", default=RUNS,
-                        help="the directory of the studies and probes (default runs; "
-                        "from a pinned worktree: the main checkout's runs/)")
-    parser.add_argument("--dry-run", action="store_true",
-                        help="print the commands of the stages, run nothing")
+    parser = orchestrator_parser("python -m experiments.screen", __doc__, "screen.md")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     env, runs = args.env, args.runs_dir
     if args.stage == "status":

@@ -101,3 +101,12 @@ def test_the_commands_score_the_table_1_runs():
     assert t[t.index("--reuse-rows") + 1] == "runs/acrobot-paper-projection"
     assert "RANDOM" not in t
     assert v[v.index("--out") + 1] == "runs/screen-acrobot/validation"
+
+
+def test_status_before_anything_ran(tmp_path):
+    text = population.status("acrobot", str(tmp_path))
+    for directory in population.member_dirs("acrobot", str(tmp_path)):
+        assert f"{directory}: not started" in text
+    for probe in ("P", "V", "T"):
+        assert f"probe {probe} (" in text and "): 0/6 rows" in text
+    assert os.listdir(tmp_path) == []  # read-only

@@ -185,3 +185,39 @@ def test_calibration_recovers_the_noise_of_the_testbeds_own_runs(tmp_path):
         ks = schedules.rollout_lengths(row, config.num_phases, config.max_rollout_length)
         exact = tb.expected_score(config, fitted, tb.schedule_value(config, fitted, ks))
         assert exact == pytest.approx(m["mean"], abs=4 * m["sd"] / np.sqrt(m["n"]) + 1.0)
+
+
+LEARNING_BUDGET, LEARNING_THRESHOLD = 500, 0.6
+
+
+def learned_share(meta_config=None, seeds=2, eval_runs=256):
+    """The paper's meta-DQN on the calibrated testbed without noise: its mean share of
+    the gap from the best schedule to the optimum after `LEARNING_BUDGET` meta-episodes
+    (the optimum and the schedule scored on the same runs)."""
+    import os
+
+    from experiments import testbed as et
+    from helpers import REPO
+
+    config, params = et.load_calibration(os.path.join(REPO, "runs", "testbed",
+                                                      "calibration.json"))
+    quiet = et.scaled_noise(params, 0.0)
+    known = tb.answers(config, quiet)
+    scores = et.train_and_score(config, quiet, seeds, (LEARNING_BUDGET,), eval_runs,
+                                meta_config=meta_config)[0]
+    reference = et.reference_scores(config, quiet, et.evaluation_keys(et.SWEEP_SEED,
+                                                                      eval_runs), known)
+    return et.share_of_gap(scores, float(reference["best_schedule"].mean()),
+                           float(reference["optimum"].mean()))["mean"]
+
+
+def test_the_meta_dqn_learns_the_known_answer():
+    """Without noise, the paper's metareasoner recovers most of the gap from the best
+    schedule to the optimum within 500 meta-episodes: the sweep's 8 meta-seeds reached
+    0.81-0.96 of it there (runs/testbed/sweep-to-4000), and these two 0.89. Below 0.6
+    means learning broke. Measured by breaking it on purpose (docs/findings.md): a
+    sign-flipped reward gives -1.22, a target network never copied 0.14, no exploration
+    (epsilon 0) 0.40, a replay that keeps only the newest 10 transitions 0.25; milder
+    bugs pass (every update drawing the same minibatch indices: 0.79; the terminal flag
+    dropped: 0.73)."""
+    assert learned_share() > LEARNING_THRESHOLD
