@@ -312,10 +312,12 @@ def figure(record: dict, path: str = FIGURE) -> str:
     ax.axhline(0.0, color="grey", lw=0.8, ls="--")
     ax.axhline(1.0, color="grey", lw=0.8, ls=":")
     ax.set_xscale("log")
+    ax.set_xticks(budgets, [str(b) for b in budgets])
+    ax.minorticks_off()
     ax.set_xlabel("meta-episodes")
-    ax.set_ylabel("share of the gap: best schedule (0) to optimum (1)")
-    ax.set_title(f"The paper's meta-DQN on the calibrated testbed "
-                 f"({record['meta_seeds']} meta-seeds per point)")
+    ax.set_ylabel("share of the gap: best schedule (0) to optimum (1)", fontsize=9)
+    ax.set_title(f"The paper's meta-DQN on the calibrated testbed, "
+                 f"{record['meta_seeds']} meta-seeds a point", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path), exist_ok=True)
