@@ -3,6 +3,8 @@ and the sweep of what the paper's meta-DQN finds in it.
 
     python -m experiments.testbed calibrate    # runs/testbed/calibration.json (seconds)
     python -m experiments.testbed sweep        # runs/testbed/sweep.json, the figure
+    python -m experiments.testbed screen --out runs/testbed/screen   # design choices
+    python -m experiments.testbed confirm --out runs/testbed/screen  # the chosen one
 
 **Calibration** (`calibrate`), from a study's committed runs (default the Acrobot
 projecting study, ``runs/acrobot-paper-projection``), on its six schedule rows:
@@ -30,6 +32,12 @@ outcome noise together), ``--meta-seeds`` metareasoners of the paper's configura
 each scored greedily at every budget of ``--budgets`` meta-episodes on ``--eval-runs``
 runs; META's score as a share of the gap from the best schedule (the best of the paper's
 six, exactly) to the optimum (exactly), with a 95% bootstrap CI over meta-seeds.
+
+**Screen** (`screen`, `confirm`): the paper's configuration and one design change each
+(`SCREEN_CELLS`: exploring starts, a direct choice of K, B, updates per transition, the
+target copy period, ensembles) at the calibrated noise, under `SCREEN_RULE`, which the
+record carries from before its first cell; `verdict` applies it, `confirm` reruns the
+chosen cell on fresh meta-seeds and runs.
 """
 
 from __future__ import annotations
@@ -164,10 +172,15 @@ def evaluation_keys(seed: int, runs: int):
 
 
 def train_and_score(config: tb.TestbedConfig, params: tb.TestbedParams, meta_seeds: int,
-                    budgets, eval_runs: int, seed: int = SWEEP_SEED, meta_config=None):
+                    budgets, eval_runs: int, seed: int = SWEEP_SEED, meta_config=None,
+                    ensemble_size: int = 0):
     """``[len(budgets), meta_seeds]`` mean greedy scores: ``meta_seeds`` metareasoners
     (one population, every member vmapped) trained on the testbed, each scored at every
-    budget on ``eval_runs`` runs (the same runs for every member and budget)."""
+    budget on ``eval_runs`` runs (the same runs for every member and budget).
+
+    With ``ensemble_size`` n > 0 also ``[len(budgets), meta_seeds // n]``: members
+    ``g n .. g n + n - 1`` acting as one (greedy on their mean Q-values,
+    `rlmeta.meta.ensemble_state`), on the same runs; returned as a pair."""
     import jax
     import jax.numpy as jnp
 
@@ -191,13 +204,33 @@ def train_and_score(config: tb.TestbedConfig, params: tb.TestbedParams, meta_see
     eval_keys = evaluation_keys(seed, eval_runs)
     score = jax.jit(lambda meta: jax.vmap(
         lambda m: trainer.play(m, eval_keys, params, 0.0, False)[1].score.mean())(meta))
-    meta, done, scores = population.init(roots), 0, []
+    if ensemble_size:
+        if meta_seeds % ensemble_size:
+            raise ValueError(f"{meta_seeds} meta-seeds do not split into ensembles of "
+                             f"{ensemble_size}")
+        ensemble = make_meta_trainer(testbed, meta_config, config.episode_limit,
+                                     ensemble=True)
+
+        def ensembles(meta):
+            def one(group):
+                members = jax.tree.map(lambda x: jax.lax.dynamic_slice_in_dim(
+                    x, group * ensemble_size, ensemble_size), meta)
+                first = jax.tree.map(lambda x: x[0], members)
+                state = first.replace(agent=members.agent)  # as ensemble_state stacks
+                return ensemble.play(state, eval_keys, params, 0.0, False)[1].score.mean()
+            return jax.vmap(one)(jnp.arange(meta_seeds // ensemble_size))
+        score_ensembles = jax.jit(ensembles)
+    meta, done, scores, ensemble_scores = population.init(roots), 0, [], []
     for budget in budgets:
         batches = budget // b - done
         if batches:
             meta = train(meta, done, batches)
             done += batches
         scores.append(np.asarray(score(meta)))
+        if ensemble_size:
+            ensemble_scores.append(np.asarray(score_ensembles(meta)))
+    if ensemble_size:
+        return np.stack(scores), np.stack(ensemble_scores)
     return np.stack(scores)
 
 
@@ -224,18 +257,27 @@ def policy_scores(config: tb.TestbedConfig, params: tb.TestbedParams, run_keys, 
         state, eval_keys))
 
 
-def reference_scores(config, params, run_keys, known: dict) -> dict:
-    """The optimum's and the best schedule's scores on the runs of ``run_keys``."""
+def reference_scores(config, params, run_keys, known: dict,
+                     direct_optimum: bool = False) -> dict:
+    """The optimum's and the best schedule's scores on the runs of ``run_keys``; with
+    ``direct_optimum`` also ``optimum_direct``, the optimum when each meta-action picks K
+    outright (``rollout_length_actions="direct"``)."""
     from rlmeta import schedules
 
-    exact = tb.optimum(config, params)
-    moves = tb.next_rollout_lengths(config)
+    def optimal(actions):
+        exact = tb.optimum(config, params, actions)
+        moves = tb.next_rollout_lengths(config, actions)
+        return policy_scores(config, params, run_keys,
+                             lambda t, k, q: moves[k, exact.actions[t, k, q]])
+
     ks = np.asarray(schedules.rollout_lengths(known["best_schedule"], config.num_phases,
                                               config.max_rollout_length))
-    return {"optimum": policy_scores(config, params, run_keys,
-                                     lambda t, k, q: moves[k, exact.actions[t, k, q]]),
-            "best_schedule": policy_scores(config, params, run_keys,
-                                           lambda t, k, q: np.full_like(k, ks[t]))}
+    out = {"optimum": optimal("steps"),
+           "best_schedule": policy_scores(config, params, run_keys,
+                                          lambda t, k, q: np.full_like(k, ks[t]))}
+    if direct_optimum:
+        out["optimum_direct"] = optimal("direct")
+    return out
 
 
 def share_of_gap(scores, best: float, optimum: float) -> dict:
@@ -289,6 +331,141 @@ def sweep(calibration: str, out: str, meta_seeds: int, budgets, multiples,
     return record
 
 
+# The design screen (issue 57, item 4): which choice, if any, closes the gap at the
+# calibrated noise. Cells: the paper's configuration and one change each.
+SCREEN_SEED = 6_200_017  # screening meta-seeds SCREEN_SEED + s (the same in every cell)
+CONFIRM_SEED = 6_300_019  # the confirmation's fresh meta-seeds and evaluation runs
+SCREEN_BUDGETS = (500, 1000, 2000)
+CHOSEN_BUDGET = 2000  # the paper's meta-training budget: the one the rule reads
+ENSEMBLE_CELL, ENSEMBLE_SIZE = "ensemble", 4
+SCREEN_CELLS = {
+    "paper": {},
+    "exploring-starts": {"exploring_starts": True},
+    "direct-K": {"rollout_length_actions": "direct"},
+    "B=2": {"batch_size": 2},
+    "B=50": {"batch_size": 50},
+    "updates=1": {"updates_per_transition": 1},
+    "updates=30": {"updates_per_transition": 30},
+    "target-copy=1": {"target_copy_episodes": 1},
+    "target-copy=100": {"target_copy_episodes": 100},
+    ENSEMBLE_CELL: {},  # the paper's config; scored as ensembles of ENSEMBLE_SIZE members
+}
+SCREEN_RULE = (
+    "Written before the screen ran. At the calibrated noise (x1), every cell trains "
+    "--meta-seeds metareasoners (meta-seeds SCREEN_SEED + s, the same in every cell) and "
+    "is scored on the same 1000 evaluation runs; a cell's result is its share of the gap "
+    "from the best schedule to the optimum of the paper's UP/DOWN/NOOP (both on those "
+    "runs) at 2000 meta-episodes (the paper's budget), paired by meta-seed with the "
+    "paper cell. The ensemble cell trains ENSEMBLE_SIZE x as many paper metareasoners "
+    "and scores each ensemble of ENSEMBLE_SIZE against the mean of its own members. A "
+    "choice helps if the 95% CI of its paired difference lies above 0; it closes the "
+    "gap if it helps and the CI of its share reaches 1. The helping choice with the "
+    "highest mean share is confirmed on 2 x --meta-seeds fresh meta-seeds and fresh "
+    "evaluation runs (CONFIRM_SEED), paired with the paper's configuration on the same "
+    "seeds and runs; the confirmation is the number reported. The other budgets are "
+    "shown, not chosen on; direct-K's share above 1 is reported against its own, higher "
+    "optimum too.")
+
+
+def _meta_config(overrides: dict):
+    from rlmeta.meta import MetaConfig
+
+    return dataclasses.replace(MetaConfig(), **overrides)
+
+
+def _cell_result(scores, reference: dict, budgets, paired_with=None) -> dict:
+    """A cell's shares of the gap per budget, and, paired with ``paired_with`` (the
+    paper cell's scores on the same seeds and runs), the differences of share."""
+    from experiments.report import bootstrap_ci
+
+    best, optimum = reference["best_schedule"], reference["optimum"]
+    shares = [share_of_gap(s, best, optimum) for s in scores]
+    out = {"scores": np.asarray(scores).tolist(), "share_of_gap": shares}
+    if "optimum_direct" in reference:
+        out["share_of_direct_gap"] = [share_of_gap(s, best, reference["optimum_direct"])
+                                      for s in scores]
+    if paired_with is not None:
+        diffs = (np.asarray(scores, np.float64) - np.asarray(paired_with, np.float64)) / (
+            optimum - best)
+        out["paired_difference"] = [
+            {"mean": float(d.mean()), "ci95": list(bootstrap_ci(
+                d, lambda v, axis=-1: np.mean(v, axis=axis)))} for d in diffs]
+    return {**out, "budgets": list(budgets)}
+
+
+def screen(calibration: str, out: str, meta_seeds: int, cells, eval_runs: int,
+           seed: int = SCREEN_SEED, budgets=SCREEN_BUDGETS) -> dict:
+    """The design screen (resumable: one entry per cell in ``out``/screen.json); the
+    rule (`SCREEN_RULE`) is written into the record before any cell runs."""
+    from experiments import checkpoint
+
+    config, params = load_calibration(calibration)
+    path = os.path.join(out, "screen.json")
+    header = {"calibration": calibration, "meta_seeds": meta_seeds, "seed": seed,
+              "budgets": list(budgets), "eval_runs": eval_runs}
+    record = {**header, "rule": SCREEN_RULE, "cells": {}}
+    if os.path.exists(path):
+        with open(path) as f:
+            saved = json.load(f)
+        if {k: saved[k] for k in header} != header:
+            raise ValueError(f"{path} holds another screen; use another --out")
+        record = saved
+    known = tb.answers(config, params)
+    if "on_these_runs" not in record:
+        record["answers"] = known
+        record["on_these_runs"] = {k: float(v.mean()) for k, v in reference_scores(
+            config, params, evaluation_keys(seed, eval_runs), known, True).items()}
+        checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
+    reference = record["on_these_runs"]
+    order = ["paper"] + [c for c in cells if c != "paper"]
+    for cell in order:
+        if cell in record["cells"]:
+            continue
+        t0 = time.time()
+        overrides = SCREEN_CELLS[cell]
+        if cell == ENSEMBLE_CELL:
+            members, groups = train_and_score(
+                config, params, meta_seeds * ENSEMBLE_SIZE, budgets, eval_runs, seed,
+                _meta_config(overrides), ENSEMBLE_SIZE)
+            own = members.reshape(len(budgets), -1, ENSEMBLE_SIZE).mean(axis=-1)
+            result = _cell_result(groups, reference, budgets, paired_with=own)
+            result["members"] = _cell_result(members, reference, budgets)
+        else:
+            scores = train_and_score(config, params, meta_seeds, budgets, eval_runs, seed,
+                                     _meta_config(overrides))
+            paper = None if cell == "paper" else record["cells"]["paper"]["scores"]
+            result = _cell_result(scores, reference, budgets, paired_with=paper)
+        result.update(overrides=overrides, seconds=time.time() - t0)
+        record["cells"][cell] = result
+        checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
+        at = list(budgets).index(CHOSEN_BUDGET) if CHOSEN_BUDGET in budgets else -1
+        share = result["share_of_gap"][at]
+        paired = result.get("paired_difference", [None] * len(budgets))[at]
+        print(f"{cell}: share of the gap at {budgets[at]} {share['mean']:+.2f} "
+              f"[{share['ci95'][0]:+.2f}, {share['ci95'][1]:+.2f}]"
+              + (f", paired {paired['mean']:+.2f} [{paired['ci95'][0]:+.2f}, "
+                 f"{paired['ci95'][1]:+.2f}]" if paired else "")
+              + f" ({result['seconds']:.0f} s)", flush=True)
+    return record
+
+
+def verdict(record: dict) -> dict:
+    """`SCREEN_RULE` applied to a screen's record: the cells that help, those that close
+    the gap, and the one to confirm (None if none helps)."""
+    at = record["budgets"].index(CHOSEN_BUDGET)
+    helps, closes = [], []
+    for cell, result in record["cells"].items():
+        paired = result.get("paired_difference")
+        if paired is None or paired[at]["ci95"][0] <= 0:
+            continue
+        helps.append(cell)
+        if result["share_of_gap"][at]["ci95"][1] >= 1:
+            closes.append(cell)
+    best = max(helps, key=lambda c: record["cells"][c]["share_of_gap"][at]["mean"],
+               default=None)
+    return {"budget": CHOSEN_BUDGET, "helps": helps, "closes": closes, "confirm": best}
+
+
 FIGURE = os.path.join("docs", "figures", "testbed_sweep.png")
 
 
@@ -327,13 +504,14 @@ def figure(record: dict, path: str = FIGURE) -> str:
 
 
 def main(argv=None) -> int:
-    """The CLI: ``calibrate`` or ``sweep``."""
+    """The CLI: ``calibrate``, ``sweep``, ``screen`` or ``confirm``."""
     from experiments import checkpoint
     from experiments.cli_parsing import run_stages
 
     parser = argparse.ArgumentParser(prog="python -m experiments.testbed",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("stage", choices=("calibrate", "sweep"))
+    parser.add_argument("stage", choices=("calibrate", "sweep", "screen", "confirm"),
+                        help="confirm: the screen's chosen cell on fresh seeds (its rule)")
     parser.add_argument("--study", default=STUDY, help="the study to calibrate to")
     parser.add_argument("--out", default=OUT, help="directory of calibration.json / sweep.json")
     parser.add_argument("--calibration", default=os.path.join(OUT, "calibration.json"),
@@ -344,6 +522,8 @@ def main(argv=None) -> int:
                         help="multiples of the calibrated noise")
     parser.add_argument("--eval-runs", type=int, default=1000)
     parser.add_argument("--figure", default=FIGURE, help="where the sweep's figure goes")
+    parser.add_argument("--cells", nargs="+", choices=list(SCREEN_CELLS),
+                        default=list(SCREEN_CELLS), help="the screen's cells (paper first)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if args.meta_seeds < 1 or args.eval_runs < 1:
         parser.error("--meta-seeds and --eval-runs must be >= 1")
@@ -361,10 +541,29 @@ def main(argv=None) -> int:
                                          json.dumps(record, indent=2))
             print(json.dumps({k: record[k] for k in ("noise", "params", "fit_residuals",
                                                       "answers")}, indent=2))
-        else:
+        elif args.stage == "sweep":
             record = sweep(args.calibration, args.out, args.meta_seeds, args.budgets,
                            args.noise, args.eval_runs)
             print(f"wrote {figure(record, args.figure)}")
+        elif args.stage == "screen":
+            record = screen(args.calibration, args.out, args.meta_seeds, args.cells,
+                            args.eval_runs)
+            print(json.dumps(verdict(record)))
+        else:
+            with open(os.path.join(args.out, "screen.json")) as f:
+                screened = json.load(f)
+            chosen = verdict(screened)["confirm"]
+            if chosen is None:
+                print("no cell helps: nothing to confirm")
+                return
+            record = screen(args.calibration, os.path.join(args.out, "confirm"),
+                            2 * screened["meta_seeds"], [chosen], screened["eval_runs"],
+                            seed=CONFIRM_SEED, budgets=screened["budgets"])
+            cell = record["cells"][chosen]
+            at = record["budgets"].index(CHOSEN_BUDGET)
+            print(json.dumps({"confirmed": chosen,
+                              "share_of_gap": cell["share_of_gap"][at],
+                              "paired_difference": cell["paired_difference"][at]}))
 
     return run_stages(stages)
 

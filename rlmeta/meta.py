@@ -16,7 +16,9 @@ default trainer is the paper's): exploring starts (each training meta-episode be
 a random K on the UP ladder), per-run env params (`MetaTrainer.play_per_run_params`, for
 domain-randomised meta-training: `rlmeta.envs.randomise`), and a meta-state that also
 sees the model's error (`error_features`: the open-loop state error at the current K and
-at fixed horizons, and the terminal rule's recall, from the phase's diagnostics).
+at fixed horizons, and the terminal rule's recall, from the phase's diagnostics). One
+more for the testbed's design screen (issue 57): ``rollout_length_actions="direct"``,
+one meta-action per K instead of UP / DOWN / NOOP.
 """
 
 from __future__ import annotations
@@ -99,9 +101,31 @@ def up_ladder(max_rollout_length: int) -> tuple[int, ...]:
     32)`` for a cap of 32. Exploring starts draw from it uniformly, i.e. uniformly over
     the number of UPs, which is how the meta-actions measure K."""
     ladder = [0]
-    while ladder[-1] < max_rollout_length:
-        ladder.append(int(apply_action(ladder[-1], UP, max_rollout_length)))
+    with jax.ensure_compile_time_eval():  # concrete even when called inside a trace
+        while ladder[-1] < max_rollout_length:
+            ladder.append(int(apply_action(ladder[-1], UP, max_rollout_length)))
     return tuple(ladder)
+
+
+ROLLOUT_LENGTH_ACTIONS = ("steps", "direct")
+
+
+def num_actions(config: "MetaConfig", max_rollout_length: int) -> int:
+    """The meta-actions under ``config``: UP / DOWN / NOOP (``steps``, the paper's 3),
+    or one per K of `up_ladder` (``direct``: 10 for a cap of 32)."""
+    if config.rollout_length_actions == "steps":
+        return NUM_META_ACTIONS
+    return len(up_ladder(max_rollout_length))
+
+
+def next_rollout_length(config: "MetaConfig", rollout_length, action,
+                        max_rollout_length: int):
+    """The K a meta-action leads to: `apply_action` (``steps``), or the ``action``-th K
+    of `up_ladder` whatever the K before (``direct``)."""
+    if config.rollout_length_actions == "steps":
+        return apply_action(rollout_length, action, max_rollout_length)
+    ladder = jnp.asarray(up_ladder(max_rollout_length), jnp.int32)
+    return ladder[jnp.asarray(action, jnp.int32)]
 
 
 def num_features(config: "MetaConfig") -> int:
@@ -140,6 +164,10 @@ class MetaConfig:
         (`experiments.study.train`). Off: the paper (one params object for all).
       model_error_features: the meta-state is the paper's 5 features followed by
         `error_features` (10 in all). Needs ``DynaConfig.diagnostics``. Off: the paper.
+      rollout_length_actions: ``steps``, the paper's UP / DOWN / NOOP on K; or
+        ``direct``, one meta-action per K of `up_ladder`, chosen outright whatever the K
+        before (`next_rollout_length`; the testbed's design screen, issue 57). Steps:
+        the paper.
       population: S, metareasoners meta-trained side by side as one program
         (`make_population`: every learning state and run gets a leading member axis).
         A study's member s draws every stream of the study's seed + s, so it is the
@@ -163,6 +191,7 @@ class MetaConfig:
     exploring_starts: bool = False
     domain_randomisation: bool = False
     model_error_features: bool = False
+    rollout_length_actions: str = "steps"
     population: int = 1
     members_in_parallel: int = 1
 
@@ -181,6 +210,8 @@ class MetaConfig:
         cc.check_count("meta.members_in_parallel", self.members_in_parallel)
         for name in ("exploring_starts", "domain_randomisation", "model_error_features"):
             cc.check_choice(f"meta.{name}", getattr(self, name), (False, True))
+        cc.check_choice("meta.rollout_length_actions", self.rollout_length_actions,
+                        ROLLOUT_LENGTH_ACTIONS)
 
     def epsilon(self, episodes_done):
         """Exploration epsilon for a batch that starts after ``episodes_done`` episodes."""
@@ -258,7 +289,7 @@ def make_meta_trainer(dyna: InnerProcess, config: MetaConfig, episode_limit: int
         raise ValueError("meta.model_error_features needs the model diagnostics "
                          "(dyna.diagnostics)")
     size = num_features(config)
-    dqn = make_dqn(config.dqn, size, NUM_META_ACTIONS)
+    dqn = make_dqn(config.dqn, size, num_actions(config, dyna.config.max_rollout_length))
     inner = dyna.config
     num_decisions = inner.num_phases
     cap = inner.max_rollout_length
@@ -362,7 +393,7 @@ def make_meta_trainer(dyna: InnerProcess, config: MetaConfig, episode_limit: int
             actions = jax.vmap(act, in_axes=(None, 0, 0, None))(
                 meta.agent.params, jax.random.split(act_key, b), obs, epsilon
             )
-            k = apply_action(k, actions, cap)
+            k = next_rollout_length(config, k, actions, cap)
             states, planned = plan(states, k)
             meta = meta.replace(key=key)
             pending = (obs, actions, stats.mean_return, learn_key)
@@ -403,7 +434,7 @@ def make_meta_trainer(dyna: InnerProcess, config: MetaConfig, episode_limit: int
         return meta, result
 
     def greedy_actions(params, obs):
-        """The greedy meta-actions (UP / DOWN / NOOP indices) for features ``[B, F]`` (F: `num_features`)."""
+        """The greedy meta-actions (`num_actions` indices) for features ``[B, F]`` (F: `num_features`)."""
         return jnp.argmax(q_values(params, obs), axis=-1)
 
     shared_init = shard_runs(dyna.init, (0, None), mesh)

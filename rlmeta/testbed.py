@@ -238,14 +238,18 @@ def quality_transition(config: TestbedConfig, params: TestbedParams) -> np.ndarr
     return t
 
 
-def next_rollout_lengths(config: TestbedConfig) -> np.ndarray:
-    """``[K + 1, 3]``: the K that UP, DOWN, NOOP lead to from each K in ``0 .. cap``
-    (`rlmeta.meta.apply_action`)."""
-    from rlmeta.meta import NUM_META_ACTIONS, apply_action
+def next_rollout_lengths(config: TestbedConfig, rollout_length_actions: str = "steps"
+                         ) -> np.ndarray:
+    """``[K + 1, A]``: the K that each meta-action leads to from each K in ``0 .. cap``
+    (`rlmeta.meta.next_rollout_length`): UP, DOWN, NOOP (``steps``, the paper's), or
+    each K of the UP ladder (``direct``)."""
+    from rlmeta.meta import MetaConfig, next_rollout_length, num_actions
 
-    ks = jnp.arange(config.max_rollout_length + 1)
-    return np.stack([np.asarray(apply_action(ks, a, config.max_rollout_length))
-                     for a in range(NUM_META_ACTIONS)], axis=1)
+    meta = MetaConfig(rollout_length_actions=rollout_length_actions)
+    cap = config.max_rollout_length
+    ks = jnp.arange(cap + 1)
+    return np.stack([np.asarray(next_rollout_length(meta, ks, jnp.full_like(ks, a), cap))
+                     for a in range(num_actions(meta, cap))], axis=1)
 
 
 def gain_table(config: TestbedConfig, params: TestbedParams) -> np.ndarray:
@@ -274,13 +278,16 @@ class Optimum(NamedTuple):
     values: np.ndarray  # [D + 1, K + 1, Q]: the optimal value to go
 
 
-def optimum(config: TestbedConfig, params: TestbedParams) -> Optimum:
+def optimum(config: TestbedConfig, params: TestbedParams,
+            rollout_length_actions: str = "steps") -> Optimum:
     """The best closed-loop meta-policy, exactly: dynamic programming over the decision
     t, the K before it and the model's quality q (which the meta-state's model-error
     feature shows; with ``reveal_noise`` > 0 this is an upper bound on what a policy of
-    the meta-state can reach)."""
+    the meta-state can reach), for the meta-actions ``rollout_length_actions`` (the
+    paper's ``steps``, or ``direct``: `rlmeta.meta.MetaConfig`)."""
     d, cap, q = config.num_phases, config.max_rollout_length, config.quality_levels
-    gains, moves = gain_table(config, params), next_rollout_lengths(config)
+    gains = gain_table(config, params)
+    moves = next_rollout_lengths(config, rollout_length_actions)
     step = quality_transition(config, params)
     values = np.zeros((d + 1, cap + 1, q))
     actions = np.zeros((d, cap + 1, q), np.int64)

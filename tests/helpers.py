@@ -9,6 +9,9 @@ import os
 import subprocess
 import sys
 
+import jax
+import numpy as np
+
 from rlmeta.dyna import DynaConfig
 from rlmeta.model import ModelConfig
 
@@ -118,3 +121,9 @@ def no_space_for(monkeypatch, name):
 
     monkeypatch.setattr(os, "fsync", fsync)
 
+
+def leaves_equal(a, b) -> bool:
+    """Every leaf equal, bit for bit (NaN where the other has NaN)."""
+    return all(np.array_equal(np.asarray(x), np.asarray(y),
+                              equal_nan=np.issubdtype(np.asarray(x).dtype, np.inexact))
+               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))

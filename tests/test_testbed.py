@@ -18,32 +18,49 @@ TINY_PARAMS = tb.TestbedParams(curvature=3.0, center_start=0.2, center_step=1.1,
                                center_trend=-0.8, drift=0.2)
 
 
-def _expectimax(config, params, t, k, quality):
+def _expectimax(config, params, t, k, quality, actions="steps"):
     """The best expected planning gain to go over the whole tree of histories: every
     meta-action at every node and every quality move, nothing merged (so a policy may
     look at the whole history; the optimum must not gain from it)."""
     if t == config.num_phases:
         return 0.0
-    moves = tb.next_rollout_lengths(config)[k]
+    moves = tb.next_rollout_lengths(config, actions)[k]
     step = tb.quality_transition(config, params)
     numpy_params = jax.tree.map(np.float64, params)
     best = -np.inf
     for next_k in moves:
         gain = float(tb.planning_gain(numpy_params, int(next_k), quality, t,
                                       config.num_phases, xp=np))
-        after = sum(p * _expectimax(config, params, t + 1, int(next_k), q)
+        after = sum(p * _expectimax(config, params, t + 1, int(next_k), q, actions)
                     for q, p in enumerate(step[quality]) if p > 0)
         best = max(best, gain + after)
     return best
 
 
-def test_optimum_equals_exhaustive_search():
-    exact = tb.optimum(TINY, TINY_PARAMS)
-    searched = np.mean([_expectimax(TINY, TINY_PARAMS, 0, 0, q)
+@pytest.mark.parametrize("actions", ["steps", "direct"])
+def test_optimum_equals_exhaustive_search(actions):
+    exact = tb.optimum(TINY, TINY_PARAMS, actions)
+    searched = np.mean([_expectimax(TINY, TINY_PARAMS, 0, 0, q, actions)
                         for q in range(TINY.quality_levels)])
     assert exact.value == pytest.approx(searched, abs=1e-9)
     # It looks at the run: it beats the best K sequence that does not.
     assert exact.value > tb.best_open_loop(TINY, TINY_PARAMS)[0] + 0.1
+
+
+def test_a_direct_choice_reaches_every_ladder_k_at_once():
+    """``direct``: action a leads to the a-th K of the UP ladder from any K; its optimum
+    can only be higher than UP / DOWN / NOOP's (every step's K is one of its choices
+    here, where the ladder is all of 0 .. cap)."""
+    from rlmeta.meta import up_ladder
+
+    direct = tb.next_rollout_lengths(TINY, "direct")
+    assert direct.shape == (TINY.max_rollout_length + 1, len(up_ladder(4)))
+    np.testing.assert_array_equal(direct, np.tile(up_ladder(4), (5, 1)))
+    assert set(up_ladder(4)) == set(range(5))
+    assert (tb.optimum(TINY, TINY_PARAMS, "direct").value
+            >= tb.optimum(TINY, TINY_PARAMS).value - 1e-12)
+    with pytest.raises(ValueError, match="rollout_length_actions"):
+        MetaConfig(rollout_length_actions="jump")
 
 
 def _simulate(config, params, policy, runs=4096, seed=0):
@@ -118,6 +135,49 @@ def test_the_metareasoner_trains_on_the_testbed():
     assert int(learned.episodes) == 10 and int(learned.agent.num_updates) == 10 * 12 * 10
     np.testing.assert_allclose(np.sum(episodes.rewards, axis=1),
                                episodes.score - episodes.stats.mean_return[:, 0], rtol=1e-5)
+
+
+def test_a_direct_metareasoner_picks_ks_of_the_ladder():
+    """With ``rollout_length_actions="direct"`` the meta-DQN has one output per ladder K
+    and every decision's K is the chosen ladder entry, from any K before."""
+    from rlmeta.meta import up_ladder
+
+    config = tb.TestbedConfig()
+    trainer = make_meta_trainer(tb.make_testbed(config),
+                                MetaConfig(rollout_length_actions="direct"),
+                                config.episode_limit)
+    meta = trainer.init(jax.random.PRNGKey(0))
+    assert [x.shape for x in jax.tree.leaves(meta.agent.params)][-2:] == [(10,), (32, 10)]
+    keys = jax.random.split(jax.random.PRNGKey(1), 10)
+    _, episodes = jax.jit(trainer.play)(meta, keys, tb.TestbedParams(), 1.0, True)
+    ladder = np.asarray(up_ladder(config.max_rollout_length))
+    np.testing.assert_array_equal(episodes.rollout_lengths, ladder[episodes.actions])
+    assert len(np.unique(np.asarray(episodes.actions))) > 3  # more than UP/DOWN/NOOP
+    features = jax.random.uniform(jax.random.PRNGKey(2), (5, 5))
+    assert np.asarray(trainer.greedy_rollout_lengths(meta.agent.params, features)).max() < 10
+
+
+def test_the_screens_rule_reads_the_paired_differences():
+    """`experiments.testbed.verdict`: a cell helps when its paired CI at the chosen budget
+    lies above 0, closes the gap when its share's CI also reaches 1; the best helping
+    cell is the one to confirm."""
+    from experiments import testbed as et
+
+    def cell(share, low, high, paired_low=None):
+        out = {"share_of_gap": [{"mean": 0.0, "ci95": [0, 0]}] * 2
+               + [{"mean": share, "ci95": [low, high]}]}
+        if paired_low is not None:
+            out["paired_difference"] = [{"mean": 0.0, "ci95": [0, 0]}] * 2 + [
+                {"mean": paired_low + 0.05, "ci95": [paired_low, paired_low + 0.1]}]
+        return out
+
+    record = {"budgets": [500, 1000, et.CHOSEN_BUDGET], "cells": {
+        "paper": cell(0.8, 0.75, 0.85), "a": cell(0.9, 0.85, 0.95, 0.02),
+        "b": cell(1.0, 0.96, 1.04, 0.1), "c": cell(1.1, 0.9, 1.3, -0.01)}}
+    assert et.verdict(record) == {"budget": et.CHOSEN_BUDGET, "helps": ["a", "b"],
+                                  "closes": ["b"], "confirm": "b"}
+    record["cells"] = {"paper": record["cells"]["paper"], "c": record["cells"]["c"]}
+    assert et.verdict(record)["confirm"] is None
 
 
 def test_policies_replay_a_metareasoners_own_runs():

@@ -64,7 +64,8 @@ NOT_NUMERIC = {"env", "preset", "out", "stage", "approaches", "progress",
                "coordinator_address", "allow_code_change", "compare_to", "loss", "enabled",
                "project_observations", "known_termination", "diagnostics", "terminal_loss",
                "terminal_threshold", "train_env_params", "test_env_params",
-               "exploring_starts", "domain_randomisation", "model_error_features"}
+               "exploring_starts", "domain_randomisation", "model_error_features",
+               "rollout_length_actions"}
 
 
 def _replace(obj, path, value):

@@ -1,0 +1,134 @@
+"""The study's population (``--meta.population``, `experiments.study`): member s is the
+metareasoner that seed + s trains alone, bit for bit at the studies' compiles (XLA's
+default optimisation; the test session's unoptimised compiles differ in the last bits,
+so these tests run the CLI at the defaults); a population's training resumes exactly and
+falls back one batch; status and the probe show each member. (A separate file from
+tests/test_population.py so that pytest-xdist runs the two side by side.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import checkpoint, run, study
+from helpers import REPO, cli, flip_byte, leaves_equal, snapshot
+
+
+# The study: the smoke preset on MountainCar (its step compiles far smaller than
+# Acrobot's RK4 sub-steps), meta-training only, as the CLI runs it: two CPU devices and
+# XLA's default optimisation (the studies' compiles).
+ARGS = ["--env", "mountaincar", "--preset", "smoke", "--no-progress", "--stage", "train"]
+POPULATION = [*ARGS, "--seed", "3", "--meta.population", "2"]
+
+
+@pytest.fixture(scope="module")
+def optimised_env(run_env):
+    return {**run_env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+
+
+@pytest.fixture(scope="module")
+def studies(optimised_env, tmp_path_factory):
+    """A population of seeds 3 and 4, and each seed trained alone."""
+    root = tmp_path_factory.mktemp("population")
+    dirs = {"population": str(root / "population"), 3: str(root / "seed3"),
+            4: str(root / "seed4")}
+    for args, out in ((POPULATION, dirs["population"]),
+                      ([*ARGS, "--seed", "3"], dirs[3]), ([*ARGS, "--seed", "4"], dirs[4])):
+        result = cli([*args, "--out", out], optimised_env, timeout=600)
+        assert result.returncode == 0, result.stderr[-3000:]
+    return dirs
+
+
+def _train_checkpoint(directory):
+    return checkpoint.load(os.path.join(directory, study.TRAIN_CKPT), readonly=True)
+
+
+def test_study_members_equal_lone_studies(studies):
+    """The study's member s (run keys, init key) is the study of seed s, bit for bit:
+    its metareasoner and every training record."""
+    saved = _train_checkpoint(studies["population"])
+    for index, seed in enumerate((3, 4)):
+        alone = _train_checkpoint(studies[seed])
+        assert leaves_equal(jax.tree.map(lambda x: x[index], saved["meta"]), alone["meta"])
+        records = saved["records"][study.member_name(seed)]
+        assert sorted(records) == sorted(alone["records"])
+        for name in records:
+            np.testing.assert_array_equal(records[name], alone["records"][name])
+
+
+def test_population_resumes_exactly_and_falls_back_one_batch(studies, optimised_env,
+                                                             tmp_path):
+    """Stopped after batch 1 (its checkpoint is the finished one's previous generation),
+    the command resumes to the same bytes; with the latest checkpoint damaged it falls
+    back to the previous one (one warning line) and redoes one batch, to the same bytes."""
+    finished = snapshot(studies["population"])
+    for case in ("stopped", "damaged"):
+        out = str(tmp_path / case)
+        shutil.copytree(studies["population"], out)
+        latest = os.path.join(out, study.TRAIN_CKPT)
+        if case == "stopped":
+            shutil.copy(checkpoint.prev_path(latest), latest)
+            os.remove(checkpoint.prev_path(latest))
+            assert int(checkpoint.load(latest)["next_batch"]) == 1
+        else:
+            flip_byte(latest)
+        result = cli([*POPULATION, "--out", out], optimised_env, timeout=600)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "meta-batch 2/2" in result.stdout and "meta-batch 1/2" not in result.stdout
+        warnings = [line for line in result.stderr.splitlines()
+                    if line.startswith("warning:")]
+        assert len(warnings) == (case == "damaged"), result.stderr
+        after = snapshot(out)
+        for name, data in finished.items():  # a damaged file is kept beside them
+            assert after[name] == data, (case, name)
+
+
+def test_status_shows_each_member(studies):
+    text = study.status(studies["population"])
+    assert "train: 2/2 meta-batches (4 of 4 meta-episodes), a population of 2 (seeds 3-4)" \
+        in text
+    for seed in (3, 4):
+        assert f"  member seed-{seed}: mean score per 100 meta-episodes" in text
+        assert f"  member seed-{seed}: mean K per 100 meta-episodes" in text
+
+
+def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp_path):
+    """The probe reads a population study as one row per member, each member scoring
+    exactly as its seed's lone study; --ensemble adds the members acting as one, and
+    config.json records each row's seed and member."""
+    out = str(tmp_path / "probe")
+    result = subprocess.run(
+        [sys.executable, "-m", "tools.meta_probe", studies["population"], studies[3],
+         "--ensemble", "both", studies[3], studies[4], "--baselines", "K=0",
+         "--runs", "2", "--batch-size", "2", "--out", out, "--no-progress"],
+        cwd=REPO, env=optimised_env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    with open(os.path.join(out, "probe.json")) as f:
+        scores = json.load(f)["scores"]
+    assert set(scores) == {"META population/seed-3", "META population/seed-4",
+                           "META seed3", "META both", "K=0"}
+    assert scores["META population/seed-3"] == scores["META seed3"]
+    with open(os.path.join(out, "config.json")) as f:
+        rows = json.load(f)["rows"]
+    member_row = rows["META population/seed-4"]
+    assert (member_row["seed"], member_row["member"]) == (4, 1)
+    assert [m["study"] for m in rows["META both"]["ensemble"]] == [studies[3], studies[4]]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--meta.population", "2", "--meta.members-in-parallel", "3"],
+     "meta.members_in_parallel (3) must be at most meta.population (2)"),
+    (["--meta.population", "0"], "meta.population must be"),
+    (["--meta.population", "2", "--stage", "all"],
+     "meta.population 2: a population is meta-trained here (--stage train"),
+])
+def test_population_options_are_checked(args, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        run.parse(["--env", "mountaincar", "--preset", "smoke", *args])
