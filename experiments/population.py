@@ -274,6 +274,59 @@ def report(env: str, runs: str = RUNS) -> str:
     return text
 
 
+def is_population_study(directory: str) -> bool:
+    """Whether ``directory`` is a population study's (``population-<env>``: its
+    config.json records a population), as `tools.results_table` and
+    `tools.results_figure` tell one from a Table 1 study."""
+    path = os.path.join(directory, "config.json")
+    if not os.path.exists(path):
+        return False
+    with open(path) as f:
+        return "population" in json.load(f)
+
+
+def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
+    """A population study's META rows on T for the Table 1 tools, each against
+    ``baseline`` (a schedule row of T, e.g. ``K=0`` or the best schedule), paired run by
+    run: ``{"env", "record", "rows": [{"label", "n", "score": {mean, se} (the
+    population's with its hierarchical ci95), "against": the paired difference}]}``;
+    the rows are POPULATION (hierarchical CI), SELECTED and ENSEMBLE as far as they are
+    scored, and with ``members`` one row per member after them. ValueError if T has no
+    member or no ``baseline`` row yet."""
+    from experiments.report import hierarchical_bootstrap, mean_se, paired_difference
+    from experiments.screen import validation_probe_dir
+
+    with open(os.path.join(directory, "config.json")) as f:
+        record = json.load(f)
+    env, runs = record["population"]["env"], os.path.dirname(os.path.normpath(directory))
+    test = _scores(test_probe_dir(env, runs))
+    rows = member_rows(env)
+    if baseline not in test:
+        raise ValueError(f"{test_probe_dir(env, runs)} has no {baseline} row yet")
+    scored = {seed: row for seed, row in rows.items() if row in test}
+    if not scored:
+        raise ValueError(f"{test_probe_dir(env, runs)} has no member scored yet")
+    base = test[baseline]
+    out = []
+    if len(scored) == len(rows):
+        stacked = np.stack([test[rows[s]] for s in sorted(rows)])
+        out.append({"label": f"population of {len(rows)} (mean of members, hierarchical "
+                             "95% CI)", "n": stacked.shape[1],
+                    "score": hierarchical_bootstrap(stacked, resamples=RESAMPLES),
+                    "against": hierarchical_bootstrap(stacked, base, resamples=RESAMPLES)})
+    seed = selected_member(env, _scores(validation_probe_dir(env, runs)))
+    named = [(f"selected (seed {seed}, best on V)", rows[seed])] if seed in scored else []
+    ensemble = f"META {ENSEMBLE}"
+    named += [(f"ensemble of {len(rows)}", ensemble)] if ensemble in test else []
+    if members:
+        named += [(f"member seed {s}", rows[s]) for s in sorted(scored)]
+    for label, row in named:
+        mean, se = mean_se(test[row])
+        out.append({"label": label, "n": len(test[row]), "score": {"mean": mean, "se": se},
+                    "against": paired_difference(test[row], base)})
+    return {"env": env, "record": record, "rows": out}
+
+
 def _paper_meta(study_dir: str) -> float | None:
     """The paper study's META mean on paper-test (its results.json), None without one."""
     path = os.path.join(study_dir, "results.json")

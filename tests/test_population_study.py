@@ -110,3 +110,53 @@ def test_status_before_anything_ran(tmp_path):
     for probe in ("P", "V", "T"):
         assert f"probe {probe} (" in text and "): 0/6 rows" in text
     assert os.listdir(tmp_path) == []  # read-only
+
+
+def test_table_1_tools_read_a_population_study(tmp_path):
+    """`tools.results_table` and `tools.results_figure` read ``runs/population-<env>``:
+    the population row (its hierarchical CI), selected and ensemble by default, each
+    member on request, against the best schedule (table) or K = 0 (figure) on T."""
+    from tools import results_figure, results_table
+
+    env, runs = "acrobot", str(tmp_path)
+    rng = np.random.default_rng(4)
+    k0 = rng.normal(-150.0, 35.0, 100)
+    rows = population.member_rows(env)
+    test = {row: k0 + 20.0 + 2.0 * seed for seed, row in rows.items()}
+    test.update({"K=0": k0, "INC-DEC": k0 + 30.0, "META population-ensemble": k0 + 25.0})
+    _probe(population.test_probe_dir(env, runs), test)
+    _probe(os.path.join(runs, "screen-acrobot", "validation"),
+           {row: np.full(32, -100.0 + seed) for seed, row in rows.items()})  # seed 5 best
+    population.report(env, runs)
+    directory = population.population_dir(env, runs)
+    assert population.is_population_study(directory)
+    assert not population.is_population_study(str(tmp_path))
+    text = results_table.table([directory])
+    lines = [line for line in text.splitlines() if line.startswith("| Acrobot")]
+    assert len(lines) == 3 and "| META |" in text.splitlines()[0]
+    stacked = np.stack([test[rows[s]] for s in sorted(rows)])
+    want = hierarchical_bootstrap(stacked, resamples=population.RESAMPLES)
+    assert lines[0].startswith("| Acrobot, ours, META population of 5 (mean of members")
+    assert lines[0].endswith(f"| {want['mean']:.1f} [{want['ci95'][0]:.1f}, "
+                             f"{want['ci95'][1]:.1f}] |")
+    assert "META selected (seed 5, best on V)" in lines[1]
+    assert lines[2].endswith(f"| {test['META population-ensemble'].mean():.1f} ± "
+                             f"{test['META population-ensemble'].std(ddof=1) / 10:.1f} |")
+    assert len([line for line in results_table.table([directory], members=True).splitlines()
+                if line.startswith("| Acrobot")]) == 3 + 5
+    data = results_figure.differences([directory])["acrobot"]
+    assert data["approaches"] == ["META"] and len(data["studies"]) == 3
+    gain = data["studies"][0]["paired"]["META"]  # the population minus K = 0
+    assert gain["mean"] == pytest.approx(20.0 + 2.0 * 3)
+    assert gain == hierarchical_bootstrap(stacked, k0, resamples=population.RESAMPLES)
+    ensemble = data["studies"][2]["paired"]["META"]
+    assert ensemble["mean"] == pytest.approx(25.0) and ensemble["se"] == pytest.approx(0.0)
+    assert len(results_figure.differences([directory], members=True)["acrobot"]
+               ["studies"]) == 8
+    png = tmp_path / "t.png"
+    assert results_figure.main([directory, "--out", str(png)]) == 0 and png.exists()
+    # Not scored yet: no K = 0 row on T.
+    del test["K=0"]
+    _probe(population.test_probe_dir(env, runs), test)
+    with pytest.raises(ValueError, match="no K=0 row yet"):
+        results_figure.differences([directory])

@@ -12,8 +12,11 @@ paired difference of its final scores to its own K = 0 over the common evaluatio
 with its 95% percentile bootstrap CI (`experiments.report.paired_difference`, the numbers
 of the study's results.md). Beside them, the paper's Table 1 mean of the approach minus
 its K = 0 mean: the paper gives no SE or CI for a difference (nor the per-run scores to
-compute one), so its points carry no interval. Writes one PNG (default
-``docs/figures/table1.png``) and prints its path.
+compute one), so its points carry no interval. A population study's directory
+(``runs/population-<env>``) adds its META rows against its K = 0 on the same seeds: the
+population (hierarchical CI over members and runs), selected and ensemble, and with
+``--members`` each member. Writes one PNG (default ``docs/figures/table1.png``) and
+prints its path.
 """
 
 from __future__ import annotations
@@ -28,13 +31,25 @@ from tools.results_table import ENV_NAMES, load_study, model_label, print_result
 DEFAULT_OUT = os.path.join("docs", "figures", "table1.png")
 
 
-def differences(directories: list[str]) -> dict:
+def differences(directories: list[str], members: bool = False) -> dict:
     """``{env: {"approaches": [...], "studies": [{"label", "n", "paired": {approach:
     paired_difference}}], "paper": {approach: mean difference} or None}}`` of the
     studies in ``directories`` (ValueError for a directory that is not a reported study
-    or a study without K = 0)."""
+    or a study without K = 0). A population study's directory adds one series per row
+    of `experiments.population.table_rows` against its K = 0 (the population's CI
+    hierarchical), META only; each member too with ``members``."""
+    from experiments.population import is_population_study, table_rows
+
     out: dict = {}
     for directory in directories:
+        if is_population_study(directory):
+            got = table_rows(directory, MODEL_FREE, members)
+            env = out.setdefault(got["env"], {"approaches": [], "studies": [],
+                                              "paper": None})
+            env["approaches"] += [a for a in ["META"] if a not in env["approaches"]]
+            env["studies"] += [{"label": f"ours, META {row['label']}", "n": row["n"],
+                                "paired": {"META": row["against"]}} for row in got["rows"]]
+            continue
         results, record = load_study(directory)
         runs = results["runs"]
         if MODEL_FREE not in runs:
@@ -57,7 +72,7 @@ def differences(directories: list[str]) -> dict:
     return out
 
 
-def figure(directories: list[str], out: str = DEFAULT_OUT) -> str:
+def figure(directories: list[str], out: str = DEFAULT_OUT, members: bool = False) -> str:
     """Draw `differences` of ``directories`` (see the module docstring) as a PNG at
     ``out``; returns its path."""
     import matplotlib
@@ -65,7 +80,7 @@ def figure(directories: list[str], out: str = DEFAULT_OUT) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = differences(directories)
+    data = differences(directories, members)
     fig, axes = plt.subplots(1, len(data), figsize=(5.5 * len(data), 4.2), squeeze=False)
     markers = "osv^Dp"
     # One colour and marker per study label, the same in every panel.
@@ -114,8 +129,10 @@ def main(argv=None) -> int:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("directories", nargs="+", help="reported study directories")
     ap.add_argument("--out", default=DEFAULT_OUT, help=f"the PNG to write ({DEFAULT_OUT})")
+    ap.add_argument("--members", action="store_true",
+                    help="a population study's members, one marker each, beside its rows")
     args = ap.parse_args(argv)
-    return print_result(lambda: figure(args.directories, args.out))
+    return print_result(lambda: figure(args.directories, args.out, args.members))
 
 
 if __name__ == "__main__":

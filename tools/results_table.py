@@ -8,7 +8,13 @@ Reads each study directory's ``results.json`` (written by the study's report sta
 ``config.json`` (its recorded options and commit): per env (in the order the directories
 first name it) a row of ours per study, labelled with its model options (mean ± SE per
 approach; n, real-step budget, meta-episodes, the study's commit and start date), then
-the paper's row once. Prints to stdout; nothing is recomputed.
+the paper's row once. A population study's directory (``runs/population-<env>``,
+`experiments.population`) adds its META rows to its env: the population (mean of its
+members, hierarchical 95% CI), the selected member and the ensemble, scored on the
+Table 1 evaluation seeds; ``--members`` adds one row per member. Prints to stdout;
+nothing is recomputed but a population's bootstrap.
+
+    python -m tools.results_table runs/acrobot-paper-projection runs/population-acrobot
 """
 
 from __future__ import annotations
@@ -64,14 +70,50 @@ def model_label(dyna: dict) -> str:
                                      if v != defaults[f])
 
 
-def table(directories: list[str]) -> str:
-    """The markdown table of the studies in ``directories`` (see the module docstring)."""
-    loaded = [load_study(d) for d in directories]
+def population_lines(directory: str, approaches: list[str], members: bool = False
+                     ) -> tuple[str, list[str]]:
+    """``(env, rows)``: a population study's META rows (`experiments.population.table_rows`:
+    the population with its hierarchical 95% CI, selected, ensemble; each member with
+    ``members``) as table rows, the META column filled, the others ``-``."""
+    from experiments.population import BEST_SCHEDULE, table_rows
+
+    with open(os.path.join(directory, "config.json")) as f:
+        env_id = json.load(f)["population"]["env"]
+    got = table_rows(directory, BEST_SCHEDULE[env_id], members)
+    record, env = got["record"], ENV_NAMES.get(env_id, env_id)
+    info = (f"{record['population']['meta_episodes']} meta-episodes each; "
+            f"{(record.get('git_commit') or 'unknown')[:7]}, started "
+            f"{(record.get('created') or '?')[:10]}")
+    lines = []
+    for row in got["rows"]:
+        score = row["score"]
+        cell = (f"{score['mean']:.1f} [{score['ci95'][0]:.1f}, {score['ci95'][1]:.1f}]"
+                if "ci95" in score else f"{score['mean']:.1f} ± {score['se']:.1f}")
+        cells = [cell if a == "META" else "-" for a in approaches]
+        lines.append(f"| {env}, ours, META {row['label']} (n = {row['n']}, {info}) | "
+                     + " | ".join(cells) + " |")
+    return env_id, lines
+
+
+def table(directories: list[str], members: bool = False) -> str:
+    """The markdown table of the studies in ``directories`` (see the module docstring);
+    a population study's directory (`experiments.population`) adds its META rows after
+    its env's studies (each member too with ``members``)."""
+    from experiments.population import is_population_study
+
+    populations = [d for d in directories if is_population_study(d)]
+    loaded = [load_study(d) for d in directories if d not in populations]
     approaches: list[str] = []
     for results, _ in loaded:
         approaches += [a for a in results["summary"] if a not in approaches]
+    if populations and "META" not in approaches:
+        approaches.append("META")
+    extra: dict[str, list[str]] = {}
+    for directory in populations:
+        env_id, lines = population_lines(directory, approaches, members)
+        extra.setdefault(env_id, []).extend(lines)
     lines = ["| | " + " | ".join(approaches) + " |", "|---|" + "---|" * len(approaches)]
-    envs = list(dict.fromkeys(results["env"] for results, _ in loaded))
+    envs = list(dict.fromkeys([results["env"] for results, _ in loaded] + list(extra)))
     for env_id in envs:
         env = ENV_NAMES.get(env_id, env_id)
         studies = [(results, record) for results, record in loaded if results["env"] == env_id]
@@ -88,7 +130,8 @@ def table(directories: list[str]) -> str:
                      f"{study['dyna']['total_steps'] // 1000}k steps, "
                      f"{study['meta_episodes']} meta-episodes; {commit}, started {date})")
             lines.append(f"| {label} | " + " | ".join(ours) + " |")
-        paper_table = studies[0][0].get("paper")
+        lines += extra.get(env_id, [])
+        paper_table = studies[0][0].get("paper") if studies else None
         if not paper_table:  # an env the paper did not study
             continue
         paper = [("{} ± {}".format(*paper_table[a]) if a in paper_table else "-")
@@ -101,9 +144,12 @@ def main(argv=None) -> int:
     """The command line: print the table; exit status 2 on unreadable input."""
     ap = argparse.ArgumentParser(prog="python -m tools.results_table",
                                  description=__doc__.split("\n\n")[0])
-    ap.add_argument("directories", nargs="+", help="reported study directories")
+    ap.add_argument("directories", nargs="+", help="reported study directories (a "
+                    "population study's too: runs/population-<env>)")
+    ap.add_argument("--members", action="store_true",
+                    help="a population study's members, one row each, beside its rows")
     args = ap.parse_args(argv)
-    return print_result(lambda: table(args.directories))
+    return print_result(lambda: table(args.directories, args.members))
 
 
 def print_result(produce) -> int:
