@@ -467,12 +467,43 @@ def report(out: str) -> str:
               "|---|" + "---|" * d]
     for r in order:
         lines.append(f"| {r} |" + "".join(f" {k:.1f} |" for k in ks[r]))
+    populations = _populations(record.get("rows", {}), metas, scores)
+    if populations:
+        lines += ["", "Populations (each member a row above): the mean over members of "
+                  "their mean scores, with a hierarchical bootstrap 95% CI (members, then "
+                  "runs within each), and the SD of the members' means:", ""]
+        lines += [f"- META {name}: {p['mean']:.1f} [{p['ci95'][0]:.1f}, "
+                  f"{p['ci95'][1]:.1f}] over {p['members']} members; members' SD "
+                  f"{p['members_sd']:.1f}" for name, p in populations.items()]
     text = "\n".join(lines) + "\n"
     checkpoint.atomic_write_text(os.path.join(out, "probe.md"), text)
-    checkpoint.atomic_write_text(os.path.join(out, "probe.json"), json.dumps(
-        {"probe": probe, "rows": table, "mean_rollout_length": ks,
-         "scores": {r: scores[r].tolist() for r in order}}, indent=2))
+    reported = {"probe": probe, "rows": table, "mean_rollout_length": ks,
+                "scores": {r: scores[r].tolist() for r in order}}
+    if populations:
+        reported["populations"] = populations
+    checkpoint.atomic_write_text(os.path.join(out, "probe.json"),
+                                 json.dumps(reported, indent=2))
     return text
+
+
+def _populations(noted: dict, metas: list[str], scores: dict) -> dict:
+    """``{name: hierarchical_bootstrap + members_sd}`` of every population study whose
+    members all have rows here (config.json's row notes name each member's study)."""
+    from experiments.report import hierarchical_bootstrap
+
+    groups: dict = {}
+    for r in metas:
+        info = noted.get(r, {})
+        if "member" in info:
+            groups.setdefault(info["study"], (info["population"], []))[1].append(r)
+    out = {}
+    for directory, (size, rows) in groups.items():
+        if len(rows) == size:
+            stacked = np.stack([scores[r] for r in rows])
+            name = os.path.basename(os.path.normpath(directory))
+            out[name] = {**hierarchical_bootstrap(stacked), "rows": rows,
+                         "members_sd": float(stacked.mean(axis=1).std(ddof=1))}
+    return out
 
 
 def parse(argv):

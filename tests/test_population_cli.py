@@ -117,6 +117,9 @@ def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp
     assert scores["META population/seed-3"] == scores["META seed3"]
     with open(os.path.join(out, "config.json")) as f:
         rows = json.load(f)["rows"]
+    with open(os.path.join(out, "probe.md")) as f:
+        text = f.read()
+    assert "- META population: " in text and "over 2 members" in text  # its population row
     member_row = rows["META population/seed-4"]
     assert (member_row["seed"], member_row["member"]) == (4, 1)
     assert [m["study"] for m in rows["META both"]["ensemble"]] == [studies[3], studies[4]]
