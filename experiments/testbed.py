@@ -3,6 +3,7 @@ and the sweep of what the paper's meta-DQN finds in it.
 
     python -m experiments.testbed calibrate    # runs/testbed/calibration.json (seconds)
     python -m experiments.testbed sweep        # runs/testbed/sweep.json, the figure
+    python -m experiments.testbed knobs --out runs/testbed/knobs     # unidentified knobs
     python -m experiments.testbed screen --out runs/testbed/screen   # design choices
     python -m experiments.testbed confirm --out runs/testbed/screen  # the chosen one
 
@@ -106,17 +107,21 @@ def _schedule_gains(config, params) -> dict:
         row, config.num_phases, config.max_rollout_length))) for row in SCHEDULE_ROWS}
 
 
-def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams):
+def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
+                center_step: float | None = None):
     """``(params, residuals)``: ``base`` with the four shape parameters fitted by least
     squares to the schedules' mean scores minus K = 0's, then ``start_return`` and
-    ``base_gain`` so that the first J and K = 0's mean score are the study's."""
+    ``base_gain`` so that the first J and K = 0's mean score are the study's. With
+    ``center_step`` given, that one is held there and the other three fitted (how much
+    runs differ is not identified: `knob_sweep` moves it so)."""
     from scipy.optimize import least_squares
 
     target = np.array([moments[r]["mean"] - moments["K=0"]["mean"] for r in SCHEDULE_ROWS[1:]])
 
     def shaped(x):
+        step = float(x[2]) if center_step is None else float(center_step)
         return base.replace(curvature=float(np.exp(x[0])), center_start=float(x[1]),
-                            center_step=float(x[2]), center_trend=float(x[3]))
+                            center_step=step, center_trend=float(x[3]))
 
     def residual(x):
         gains = _schedule_gains(config, shaped(x))
@@ -331,6 +336,77 @@ def sweep(calibration: str, out: str, meta_seeds: int, budgets, multiples,
     return record
 
 
+# The knobs the studies do not identify (calibration's note): how visible the model's
+# quality is in the error feature (reveal_noise, in units of return error: one quality
+# level is error_level_step = 40 apart) and how much runs differ in their best K
+# (center_step, log2(1 + K) per level; calibrated 3.9).
+KNOBS = {"reveal_noise": (20.0, 40.0, 80.0), "center_step": (1.0, 2.0, 3.0)}
+KNOB_BUDGETS = (500, 1000, 2000)
+
+
+def _mean_ci(values) -> dict:
+    """Mean and 95% bootstrap CI over meta-seeds."""
+    from experiments.report import bootstrap_ci
+
+    values = np.asarray(values, np.float64)
+    return {"mean": float(values.mean()), "ci95": list(bootstrap_ci(
+        values, lambda v, axis=-1: np.mean(v, axis=axis)))}
+
+
+def knob_sweep(calibration: str, out: str, meta_seeds: int, knobs: dict, eval_runs: int,
+               budgets=KNOB_BUDGETS) -> dict:
+    """At the calibrated noise, one knob at a time set to each of its values (the rest
+    as calibrated; for ``center_step`` the other shape parameters refitted to the
+    schedules' means, `fit_effects`): the exact answers (the gap moves with it; with
+    ``reveal_noise`` the optimum, which reads the quality itself, is an upper bound) and
+    META's share of the gap per budget (resumable: one entry per knob value in
+    ``out``/knobs.json)."""
+    from experiments import checkpoint
+
+    config, params = load_calibration(calibration)
+    with open(calibration) as f:
+        moments = json.load(f)["moments"]
+    path = os.path.join(out, "knobs.json")
+    header = {"calibration": calibration, "meta_seeds": meta_seeds,
+              "budgets": list(budgets), "eval_runs": eval_runs}
+    record = {**header, "points": {}}
+    if os.path.exists(path):
+        with open(path) as f:
+            saved = json.load(f)
+        if {k: saved[k] for k in header} != header:
+            raise ValueError(f"{path} holds another knob sweep; use another --out")
+        record = saved
+    for knob, values in knobs.items():
+        for value in values:
+            name = f"{knob}={value:g}"
+            if name in record["points"]:
+                continue
+            t0 = time.time()
+            if knob == "center_step":  # refit the rest: the schedules' means stay
+                changed, residuals = fit_effects(config, moments, params, center_step=value)
+            else:
+                changed, residuals = params.replace(**{knob: value}), None
+            known = tb.answers(config, changed)
+            scores = train_and_score(config, changed, meta_seeds, budgets, eval_runs)
+            reference = {k: float(v.mean()) for k, v in reference_scores(
+                config, changed, evaluation_keys(SWEEP_SEED, eval_runs), known).items()}
+            record["points"][name] = {
+                "knob": knob, "value": value, "answers": known, "on_these_runs": reference,
+                "params": {k: float(v) for k, v in dataclasses.asdict(changed).items()},
+                "fit_residuals": residuals,
+                "scores": scores.tolist(), "seconds": time.time() - t0,
+                "share_of_gap": [share_of_gap(s, reference["best_schedule"],
+                                              reference["optimum"]) for s in scores],
+                "minus_best_schedule": [_mean_ci(s - reference["best_schedule"])
+                                        for s in scores]}
+            checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
+            print(f"{name}: gap {known['gap']:.1f}, share per budget "
+                  + ", ".join(f"{b}: {p['mean']:+.2f}" for b, p in
+                              zip(budgets, record["points"][name]["share_of_gap"]))
+                  + f" ({time.time() - t0:.0f} s)", flush=True)
+    return record
+
+
 # The design screen (issue 57, item 4): which choice, if any, closes the gap at the
 # calibrated noise. Cells: the paper's configuration and one change each.
 SCREEN_SEED = 6_200_017  # screening meta-seeds SCREEN_SEED + s (the same in every cell)
@@ -504,13 +580,13 @@ def figure(record: dict, path: str = FIGURE) -> str:
 
 
 def main(argv=None) -> int:
-    """The CLI: ``calibrate``, ``sweep``, ``screen`` or ``confirm``."""
+    """The CLI: ``calibrate``, ``sweep``, ``knobs``, ``screen`` or ``confirm``."""
     from experiments import checkpoint
     from experiments.cli_parsing import run_stages
 
     parser = argparse.ArgumentParser(prog="python -m experiments.testbed",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("stage", choices=("calibrate", "sweep", "screen", "confirm"),
+    parser.add_argument("stage", choices=("calibrate", "sweep", "knobs", "screen", "confirm"),
                         help="confirm: the screen's chosen cell on fresh seeds (its rule)")
     parser.add_argument("--study", default=STUDY, help="the study to calibrate to")
     parser.add_argument("--out", default=OUT, help="directory of calibration.json / sweep.json")
@@ -545,6 +621,8 @@ def main(argv=None) -> int:
             record = sweep(args.calibration, args.out, args.meta_seeds, args.budgets,
                            args.noise, args.eval_runs)
             print(f"wrote {figure(record, args.figure)}")
+        elif args.stage == "knobs":
+            knob_sweep(args.calibration, args.out, args.meta_seeds, KNOBS, args.eval_runs)
         elif args.stage == "screen":
             record = screen(args.calibration, args.out, args.meta_seeds, args.cells,
                             args.eval_runs)

@@ -281,3 +281,28 @@ def test_the_meta_dqn_learns_the_known_answer():
     bugs pass (every update drawing the same minibatch indices: 0.79; the terminal flag
     dropped: 0.73)."""
     assert learned_share() > LEARNING_THRESHOLD
+
+
+def test_the_schedules_do_not_say_how_much_runs_differ():
+    """`experiments.testbed.fit_effects` with ``center_step`` held: the fit of the
+    committed calibration's schedule means is the same whatever the step (the knob is
+    not identified), while the gap to the optimum grows with it."""
+    import json
+    import os
+
+    from experiments import testbed as et
+    from helpers import REPO
+
+    path = os.path.join(REPO, "runs", "testbed", "calibration.json")
+    config, params = et.load_calibration(path)
+    with open(path) as f:
+        moments = json.load(f)["moments"]
+    gaps, fits = [], []
+    for step in (1.0, 3.0):
+        fitted, residuals = et.fit_effects(config, moments, params, center_step=step)
+        assert float(fitted.center_step) == step
+        known = tb.answers(config, fitted)
+        gaps.append(known["gap"])
+        fits.append([known["schedules"][r] for r in et.SCHEDULE_ROWS])
+    np.testing.assert_allclose(fits[0], fits[1], atol=0.05)
+    assert gaps[1] > gaps[0] + 10.0
