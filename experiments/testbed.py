@@ -3,6 +3,7 @@ and the sweep of what the paper's meta-DQN finds in it.
 
     python -m experiments.testbed calibrate    # runs/testbed/calibration.json (seconds)
     python -m experiments.testbed sweep        # runs/testbed/sweep.json, the figure
+    python -m experiments.testbed figure --sweeps DIR...             # the sweeps' figure
     python -m experiments.testbed knobs --out runs/testbed/knobs     # unidentified knobs
     python -m experiments.testbed screen --out runs/testbed/screen   # design choices
     python -m experiments.testbed confirm --out runs/testbed/screen  # the chosen one
@@ -545,23 +546,31 @@ def verdict(record: dict) -> dict:
 FIGURE = os.path.join("docs", "figures", "testbed_sweep.png")
 
 
-def figure(record: dict, path: str = FIGURE) -> str:
+def figure(records, path: str = FIGURE) -> str:
     """The sweep's figure: META's share of the gap from the best schedule to the optimum
     against meta-episodes (log scale), one line per noise multiple, 95% CIs over
-    meta-seeds as bands; 0 is the best schedule, 1 the optimum."""
+    meta-seeds as bands; 0 is the best schedule, 1 the optimum. ``records``: one sweep's
+    record or several (a noise multiple in a later one replaces an earlier one's: a
+    longer sweep of the same seeds)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    records = [records] if isinstance(records, dict) else list(records)
+    points = {}
+    for record in records:
+        points.update({name: (record["budgets"], point)
+                       for name, point in record["points"].items()})
+    budgets = sorted({b for record in records for b in record["budgets"]})
+    seeds = sorted({record["meta_seeds"] for record in records})
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    budgets = record["budgets"]
-    for name, point in sorted(record["points"].items(), key=lambda p: float(p[0])):
+    for name, (point_budgets, point) in sorted(points.items(), key=lambda p: float(p[0])):
         means = [s["mean"] for s in point["share_of_gap"]]
         low = [s["ci95"][0] for s in point["share_of_gap"]]
         high = [s["ci95"][1] for s in point["share_of_gap"]]
-        line, = ax.plot(budgets, means, marker="o", label=f"noise x{name}")
-        ax.fill_between(budgets, low, high, color=line.get_color(), alpha=0.2)
+        line, = ax.plot(point_budgets, means, marker="o", label=f"noise x{name}")
+        ax.fill_between(point_budgets, low, high, color=line.get_color(), alpha=0.2)
     ax.axhline(0.0, color="grey", lw=0.8, ls="--")
     ax.axhline(1.0, color="grey", lw=0.8, ls=":")
     ax.set_xscale("log")
@@ -570,7 +579,7 @@ def figure(record: dict, path: str = FIGURE) -> str:
     ax.set_xlabel("meta-episodes")
     ax.set_ylabel("share of the gap: best schedule (0) to optimum (1)", fontsize=9)
     ax.set_title(f"The paper's meta-DQN on the calibrated testbed, "
-                 f"{record['meta_seeds']} meta-seeds a point", fontsize=10)
+                 f"{'/'.join(map(str, seeds))} meta-seeds a point", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -580,13 +589,15 @@ def figure(record: dict, path: str = FIGURE) -> str:
 
 
 def main(argv=None) -> int:
-    """The CLI: ``calibrate``, ``sweep``, ``knobs``, ``screen`` or ``confirm``."""
+    """The CLI: ``calibrate``, ``sweep``, ``figure``, ``knobs``, ``screen`` or
+    ``confirm``."""
     from experiments import checkpoint
     from experiments.cli_parsing import run_stages
 
     parser = argparse.ArgumentParser(prog="python -m experiments.testbed",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("stage", choices=("calibrate", "sweep", "knobs", "screen", "confirm"),
+    parser.add_argument("stage", choices=("calibrate", "sweep", "figure", "knobs", "screen",
+                                          "confirm"),
                         help="confirm: the screen's chosen cell on fresh seeds (its rule)")
     parser.add_argument("--study", default=STUDY, help="the study to calibrate to")
     parser.add_argument("--out", default=OUT, help="directory of calibration.json / sweep.json")
@@ -598,6 +609,9 @@ def main(argv=None) -> int:
                         help="multiples of the calibrated noise")
     parser.add_argument("--eval-runs", type=int, default=1000)
     parser.add_argument("--figure", default=FIGURE, help="where the sweep's figure goes")
+    parser.add_argument("--sweeps", nargs="+", default=None, metavar="DIR",
+                        help="figure: the sweeps' directories to draw (later ones replace "
+                        "an earlier one's noise multiples)")
     parser.add_argument("--cells", nargs="+", choices=list(SCREEN_CELLS),
                         default=list(SCREEN_CELLS), help="the screen's cells (paper first)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
@@ -621,6 +635,12 @@ def main(argv=None) -> int:
             record = sweep(args.calibration, args.out, args.meta_seeds, args.budgets,
                            args.noise, args.eval_runs)
             print(f"wrote {figure(record, args.figure)}")
+        elif args.stage == "figure":
+            records = []
+            for directory in args.sweeps or [args.out]:
+                with open(os.path.join(directory, "sweep.json")) as f:
+                    records.append(json.load(f))
+            print(f"wrote {figure(records, args.figure)}")
         elif args.stage == "knobs":
             knob_sweep(args.calibration, args.out, args.meta_seeds, KNOBS, args.eval_runs)
         elif args.stage == "screen":
