@@ -297,6 +297,18 @@ def share_of_gap(scores, best: float, optimum: float) -> dict:
     return {"mean": float(shares.mean()), "ci95": [low, high], "per_seed": shares.tolist()}
 
 
+def _resumed(path: str, header: dict, fresh: dict, what: str) -> dict:
+    """The record at ``path`` if it is the same ``header``'s (resume), ``{**header,
+    **fresh}`` if there is none; ValueError if it holds another ``what``."""
+    if not os.path.exists(path):
+        return {**header, **fresh}
+    with open(path) as f:
+        saved = json.load(f)
+    if {k: saved.get(k) for k in header} != header:
+        raise ValueError(f"{path} holds another {what}; use another --out")
+    return saved
+
+
 def sweep(calibration: str, out: str, meta_seeds: int, budgets, multiples,
           eval_runs: int) -> dict:
     """The sweep over noise multiples (resumable: one entry per multiple in ``out``)."""
@@ -304,37 +316,42 @@ def sweep(calibration: str, out: str, meta_seeds: int, budgets, multiples,
 
     config, params = load_calibration(calibration)
     path = os.path.join(out, "sweep.json")
-    record = {"calibration": calibration, "meta_seeds": meta_seeds, "budgets": list(budgets),
-              "eval_runs": eval_runs, "points": {}}
-    if os.path.exists(path):
-        with open(path) as f:
-            saved = json.load(f)
-        if {k: saved[k] for k in ("calibration", "meta_seeds", "budgets", "eval_runs")} != \
-                {k: record[k] for k in ("calibration", "meta_seeds", "budgets", "eval_runs")}:
-            raise ValueError(f"{path} holds another sweep; use another --out")
-        record = saved
+    record = _resumed(path, {"calibration": calibration, "meta_seeds": meta_seeds,
+                             "budgets": list(budgets), "eval_runs": eval_runs},
+                      {"points": {}}, "sweep")
     for multiple in multiples:
         name = f"{multiple:g}"
         if name in record["points"]:
             continue
-        noisy = scaled_noise(params, multiple)
-        known = tb.answers(config, noisy)
-        t0 = time.time()
-        scores = train_and_score(config, noisy, meta_seeds, budgets, eval_runs)
-        # The references on the very runs META is scored on (common random numbers).
-        reference = {k: float(v.mean()) for k, v in reference_scores(
-            config, noisy, evaluation_keys(SWEEP_SEED, eval_runs), known).items()}
-        record["points"][name] = {
-            "noise_multiple": multiple, "answers": known, "on_these_runs": reference,
-            "scores": scores.tolist(), "seconds": time.time() - t0,
-            "share_of_gap": [share_of_gap(s, reference["best_schedule"],
-                                          reference["optimum"]) for s in scores]}
+        point = _scored_point(config, scaled_noise(params, multiple), meta_seeds, budgets,
+                              eval_runs)
+        record["points"][name] = {"noise_multiple": multiple, **point}
         checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
-        print(f"noise x{name}: share of the gap per budget "
-              + ", ".join(f"{b}: {p['mean']:+.2f}" for b, p in
-                          zip(budgets, record["points"][name]["share_of_gap"]))
-              + f" ({time.time() - t0:.0f} s)", flush=True)
+        print(f"noise x{name}: " + _shares_line(point, budgets), flush=True)
     return record
+
+
+def _scored_point(config, params, meta_seeds: int, budgets, eval_runs: int) -> dict:
+    """One point of a sweep: the exact answers, META's scores per budget (train_and_score
+    at SWEEP_SEED), the optimum's and the best schedule's on the same runs (common random
+    numbers), META's share of the gap and its score minus the best schedule's."""
+    t0 = time.time()
+    known = tb.answers(config, params)
+    scores = train_and_score(config, params, meta_seeds, budgets, eval_runs)
+    reference = {k: float(v.mean()) for k, v in reference_scores(
+        config, params, evaluation_keys(SWEEP_SEED, eval_runs), known).items()}
+    return {"answers": known, "on_these_runs": reference, "scores": scores.tolist(),
+            "seconds": time.time() - t0,
+            "share_of_gap": [share_of_gap(s, reference["best_schedule"],
+                                          reference["optimum"]) for s in scores],
+            "minus_best_schedule": [_mean_ci(s - reference["best_schedule"])
+                                    for s in scores]}
+
+
+def _shares_line(point: dict, budgets) -> str:
+    return ("share of the gap per budget " + ", ".join(
+        f"{b}: {p['mean']:+.2f}" for b, p in zip(budgets, point["share_of_gap"]))
+        + f" ({point['seconds']:.0f} s)")
 
 
 # The knobs the studies do not identify (calibration's note): how visible the model's
@@ -368,43 +385,25 @@ def knob_sweep(calibration: str, out: str, meta_seeds: int, knobs: dict, eval_ru
     with open(calibration) as f:
         moments = json.load(f)["moments"]
     path = os.path.join(out, "knobs.json")
-    header = {"calibration": calibration, "meta_seeds": meta_seeds,
-              "budgets": list(budgets), "eval_runs": eval_runs}
-    record = {**header, "points": {}}
-    if os.path.exists(path):
-        with open(path) as f:
-            saved = json.load(f)
-        if {k: saved[k] for k in header} != header:
-            raise ValueError(f"{path} holds another knob sweep; use another --out")
-        record = saved
+    record = _resumed(path, {"calibration": calibration, "meta_seeds": meta_seeds,
+                             "budgets": list(budgets), "eval_runs": eval_runs},
+                      {"points": {}}, "knob sweep")
     for knob, values in knobs.items():
         for value in values:
             name = f"{knob}={value:g}"
             if name in record["points"]:
                 continue
-            t0 = time.time()
             if knob == "center_step":  # refit the rest: the schedules' means stay
                 changed, residuals = fit_effects(config, moments, params, center_step=value)
             else:
                 changed, residuals = params.replace(**{knob: value}), None
-            known = tb.answers(config, changed)
-            scores = train_and_score(config, changed, meta_seeds, budgets, eval_runs)
-            reference = {k: float(v.mean()) for k, v in reference_scores(
-                config, changed, evaluation_keys(SWEEP_SEED, eval_runs), known).items()}
+            point = _scored_point(config, changed, meta_seeds, budgets, eval_runs)
             record["points"][name] = {
-                "knob": knob, "value": value, "answers": known, "on_these_runs": reference,
-                "params": {k: float(v) for k, v in dataclasses.asdict(changed).items()},
-                "fit_residuals": residuals,
-                "scores": scores.tolist(), "seconds": time.time() - t0,
-                "share_of_gap": [share_of_gap(s, reference["best_schedule"],
-                                              reference["optimum"]) for s in scores],
-                "minus_best_schedule": [_mean_ci(s - reference["best_schedule"])
-                                        for s in scores]}
+                "knob": knob, "value": value, **point, "fit_residuals": residuals,
+                "params": {k: float(v) for k, v in dataclasses.asdict(changed).items()}}
             checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
-            print(f"{name}: gap {known['gap']:.1f}, share per budget "
-                  + ", ".join(f"{b}: {p['mean']:+.2f}" for b, p in
-                              zip(budgets, record["points"][name]["share_of_gap"]))
-                  + f" ({time.time() - t0:.0f} s)", flush=True)
+            print(f"{name}: gap {point['answers']['gap']:.1f}, "
+                  + _shares_line(point, budgets), flush=True)
     return record
 
 
@@ -478,15 +477,9 @@ def screen(calibration: str, out: str, meta_seeds: int, cells, eval_runs: int,
 
     config, params = load_calibration(calibration)
     path = os.path.join(out, "screen.json")
-    header = {"calibration": calibration, "meta_seeds": meta_seeds, "seed": seed,
-              "budgets": list(budgets), "eval_runs": eval_runs}
-    record = {**header, "rule": SCREEN_RULE, "cells": {}}
-    if os.path.exists(path):
-        with open(path) as f:
-            saved = json.load(f)
-        if {k: saved[k] for k in header} != header:
-            raise ValueError(f"{path} holds another screen; use another --out")
-        record = saved
+    record = _resumed(path, {"calibration": calibration, "meta_seeds": meta_seeds,
+                             "seed": seed, "budgets": list(budgets), "eval_runs": eval_runs},
+                      {"rule": SCREEN_RULE, "cells": {}}, "screen")
     known = tb.answers(config, params)
     if "on_these_runs" not in record:
         record["answers"] = known
