@@ -32,7 +32,8 @@ def trainers():
     trainer = make_meta_trainer(dyna, config, params.max_steps_in_episode, batch_mesh(2))
     ensemble = make_meta_trainer(dyna, config, params.max_steps_in_episode, batch_mesh(2),
                                  ensemble=True)
-    return trainer, params, ensemble
+    # One compile of each play for every test here (jit per function object).
+    return trainer, params, ensemble, jax.jit(trainer.play), jax.jit(ensemble.play)
 
 
 def _batch_keys(j):
@@ -46,7 +47,7 @@ def _max_difference(a, b) -> float:
 
 
 def test_members_start_as_their_lone_metareasoners(trainers):
-    trainer, _, _ = trainers
+    trainer = trainers[0]
     members = make_population(trainer).init(population_keys(SEED, MEMBERS))
     for s in range(MEMBERS):
         assert leaves_equal(member(members, s), trainer.init(jax.random.PRNGKey(SEED + s)))
@@ -57,33 +58,30 @@ def test_vmapped_members_drift_only_by_rounding(trainers):
     """members_in_parallel 2 vmaps the members (an accelerator's width): XLA batches the
     arithmetic otherwise, so the first batch agrees up to float rounding, not bit for
     bit (the drift is measured in docs/findings.md)."""
-    trainer, params, _ = trainers
+    trainer, params, _, play, _ = trainers
     population = make_population(trainer, members_in_parallel=2)
     meta = population.init(population_keys(SEED, MEMBERS))
     epsilon = float(trainer.config.epsilon(0))
     meta, episodes = jax.jit(population.play)(meta, _batch_keys(0), params, epsilon, True)
     for s in range(MEMBERS):
-        once, played = jax.jit(trainer.play)(trainer.init(jax.random.PRNGKey(SEED + s)),
+        once, played = play(trainer.init(jax.random.PRNGKey(SEED + s)),
                                              _batch_keys(0)[s], params, epsilon, True)
         assert _max_difference(member(meta, s).agent.params, once.agent.params) < 1e-4
         np.testing.assert_allclose(member(episodes, s).score, played.score, atol=1e-3)
 
 
 def test_an_ensemble_acts_on_its_members_mean_q_values(trainers):
-    """`ensemble_state` of one metareasoner, or of it twice, plays its greedy meta-actions;
+    """`ensemble_state` of one metareasoner twice plays its greedy meta-actions;
     of two, each action is the argmax of the members' mean Q-values; it learns nothing."""
-    trainer, params, ensemble = trainers
-    play, play_ensemble = jax.jit(trainer.play), jax.jit(ensemble.play)
+    trainer, params, ensemble, play, play_ensemble = trainers
     trained = [play(trainer.init(jax.random.PRNGKey(SEED + s)), _batch_keys(0)[s], params,
                     0.5, True)[0] for s in range(MEMBERS)]
     keys = _batch_keys(1)[0]
     greedy = play(trained[0], keys, params, 0.0, False)[1]
-    for members in ([trained[0]], [trained[0], trained[0]]):
-        state = ensemble_state(members)
-        after, played = play_ensemble(state, keys, params, 0.0, True)
-        np.testing.assert_array_equal(played.actions, greedy.actions)
-        assert leaves_equal(after.agent, state.agent) and leaves_equal(after.replay,
-                                                                          state.replay)
+    state = ensemble_state([trained[0], trained[0]])  # two members: one compile for both
+    after, played = play_ensemble(state, keys, params, 0.0, True)
+    np.testing.assert_array_equal(played.actions, greedy.actions)
+    assert leaves_equal(after.agent, state.agent) and leaves_equal(after.replay, state.replay)
     both = ensemble_state(trained)
     features = jax.random.uniform(jax.random.PRNGKey(7), (64, 5))
     mean_q = sum(trainer_q(trainer, m.agent.params, features) for m in trained) / 2

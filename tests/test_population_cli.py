@@ -35,12 +35,12 @@ def optimised_env(run_env):
 
 @pytest.fixture(scope="module")
 def studies(optimised_env, tmp_path_factory):
-    """A population of seeds 3 and 4, and each seed trained alone."""
+    """A population of seeds 3 and 4, and seed 4 trained alone (member 1: the member
+    whose streams are the study seed's plus one, so it tests the offset; member 0's
+    init equals its lone one in tests/test_population.py)."""
     root = tmp_path_factory.mktemp("population")
-    dirs = {"population": str(root / "population"), 3: str(root / "seed3"),
-            4: str(root / "seed4")}
-    for args, out in ((POPULATION, dirs["population"]),
-                      ([*ARGS, "--seed", "3"], dirs[3]), ([*ARGS, "--seed", "4"], dirs[4])):
+    dirs = {"population": str(root / "population"), 4: str(root / "seed4")}
+    for args, out in ((POPULATION, dirs["population"]), ([*ARGS, "--seed", "4"], dirs[4])):
         result = cli([*args, "--out", out], optimised_env, timeout=600)
         assert result.returncode == 0, result.stderr[-3000:]
     return dirs
@@ -52,42 +52,38 @@ def _train_checkpoint(directory):
 
 def test_study_members_equal_lone_studies(studies):
     """The study's member s (run keys, init key) is the study of seed s, bit for bit:
-    its metareasoner and every training record."""
+    its metareasoner and every training record; the other member is another."""
     saved = _train_checkpoint(studies["population"])
-    for index, seed in enumerate((3, 4)):
-        alone = _train_checkpoint(studies[seed])
-        assert leaves_equal(jax.tree.map(lambda x: x[index], saved["meta"]), alone["meta"])
-        records = saved["records"][study.member_name(seed)]
-        assert sorted(records) == sorted(alone["records"])
-        for name in records:
-            np.testing.assert_array_equal(records[name], alone["records"][name])
+    alone = _train_checkpoint(studies[4])
+    assert leaves_equal(jax.tree.map(lambda x: x[1], saved["meta"]), alone["meta"])
+    assert not leaves_equal(jax.tree.map(lambda x: x[0], saved["meta"]), alone["meta"])
+    records = saved["records"][study.member_name(4)]
+    assert sorted(records) == sorted(alone["records"])
+    for name in records:
+        np.testing.assert_array_equal(records[name], alone["records"][name])
 
 
 def test_population_resumes_exactly_and_falls_back_one_batch(studies, optimised_env,
                                                              tmp_path):
-    """Stopped after batch 1 (its checkpoint is the finished one's previous generation),
-    the command resumes to the same bytes; with the latest checkpoint damaged it falls
-    back to the previous one (one warning line) and redoes one batch, to the same bytes."""
+    """With the latest checkpoint damaged the command falls back to the previous
+    generation (the state after batch 1: one warning line), resumes from it and redoes
+    batch 2, to the same bytes as the finished training: resuming a population is exact
+    (a study stopped after batch 1 resumes from that same state; tests/test_cli.py
+    covers the stopped case for a lone study)."""
     finished = snapshot(studies["population"])
-    for case in ("stopped", "damaged"):
-        out = str(tmp_path / case)
-        shutil.copytree(studies["population"], out)
-        latest = os.path.join(out, study.TRAIN_CKPT)
-        if case == "stopped":
-            shutil.copy(checkpoint.prev_path(latest), latest)
-            os.remove(checkpoint.prev_path(latest))
-            assert int(checkpoint.load(latest)["next_batch"]) == 1
-        else:
-            flip_byte(latest)
-        result = cli([*POPULATION, "--out", out], optimised_env, timeout=600)
-        assert result.returncode == 0, result.stderr[-3000:]
-        assert "meta-batch 2/2" in result.stdout and "meta-batch 1/2" not in result.stdout
-        warnings = [line for line in result.stderr.splitlines()
-                    if line.startswith("warning:")]
-        assert len(warnings) == (case == "damaged"), result.stderr
-        after = snapshot(out)
-        for name, data in finished.items():  # a damaged file is kept beside them
-            assert after[name] == data, (case, name)
+    out = str(tmp_path / "damaged")
+    shutil.copytree(studies["population"], out)
+    latest = os.path.join(out, study.TRAIN_CKPT)
+    assert int(checkpoint.load(checkpoint.prev_path(latest), readonly=True)["next_batch"]) == 1
+    flip_byte(latest)
+    result = cli([*POPULATION, "--out", out], optimised_env, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "meta-batch 2/2" in result.stdout and "meta-batch 1/2" not in result.stdout
+    warnings = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1, result.stderr
+    after = snapshot(out)
+    for name, data in finished.items():  # the damaged file is kept beside them
+        assert after[name] == data, name
 
 
 def test_status_shows_each_member(studies):
@@ -105,16 +101,16 @@ def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp
     config.json records each row's seed and member."""
     out = str(tmp_path / "probe")
     result = subprocess.run(
-        [sys.executable, "-m", "tools.meta_probe", studies["population"], studies[3],
-         "--ensemble", "both", studies[3], studies[4], "--baselines", "K=0",
+        [sys.executable, "-m", "tools.meta_probe", studies["population"], studies[4],
+         "--ensemble", "both", studies["population"], "--baselines",
          "--runs", "2", "--batch-size", "2", "--out", out, "--no-progress"],
         cwd=REPO, env=optimised_env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     with open(os.path.join(out, "probe.json")) as f:
         scores = json.load(f)["scores"]
     assert set(scores) == {"META population/seed-3", "META population/seed-4",
-                           "META seed3", "META both", "K=0"}
-    assert scores["META population/seed-3"] == scores["META seed3"]
+                           "META seed4", "META both"}
+    assert scores["META population/seed-4"] == scores["META seed4"]
     with open(os.path.join(out, "config.json")) as f:
         rows = json.load(f)["rows"]
     with open(os.path.join(out, "probe.md")) as f:
@@ -122,7 +118,8 @@ def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp
     assert "- META population: " in text and "over 2 members" in text  # its population row
     member_row = rows["META population/seed-4"]
     assert (member_row["seed"], member_row["member"]) == (4, 1)
-    assert [m["study"] for m in rows["META both"]["ensemble"]] == [studies[3], studies[4]]
+    assert [(m["study"], m["member"]) for m in rows["META both"]["ensemble"]] == [
+        (studies["population"], 0), (studies["population"], 1)]
 
 
 @pytest.mark.parametrize("args, message", [

@@ -18,20 +18,21 @@ TINY_PARAMS = tb.TestbedParams(curvature=3.0, center_start=0.2, center_step=1.1,
                                center_trend=-0.8, drift=0.2)
 
 
-def _expectimax(config, params, t, k, quality, actions="steps"):
+def _expectimax(config, params, t, k, quality, actions="steps", tables=None):
     """The best expected planning gain to go over the whole tree of histories: every
     meta-action at every node and every quality move, nothing merged (so a policy may
     look at the whole history; the optimum must not gain from it)."""
     if t == config.num_phases:
         return 0.0
-    moves = tb.next_rollout_lengths(config, actions)[k]
-    step = tb.quality_transition(config, params)
-    numpy_params = jax.tree.map(np.float64, params)
+    if tables is None:  # the action table and quality moves, once per search
+        tables = (tb.next_rollout_lengths(config, actions),
+                  tb.quality_transition(config, params), jax.tree.map(np.float64, params))
+    moves, step, numpy_params = tables
     best = -np.inf
-    for next_k in moves:
+    for next_k in moves[k]:
         gain = float(tb.planning_gain(numpy_params, int(next_k), quality, t,
                                       config.num_phases, xp=np))
-        after = sum(p * _expectimax(config, params, t + 1, int(next_k), q, actions)
+        after = sum(p * _expectimax(config, params, t + 1, int(next_k), q, actions, tables)
                     for q, p in enumerate(step[quality]) if p > 0)
         best = max(best, gain + after)
     return best
