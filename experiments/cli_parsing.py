@@ -272,8 +272,33 @@ def orchestrator_parser(prog: str, doc: str, written: str):
     return parser
 
 
+def orchestrator_main(prog: str, doc: str, written: str, argv, status, stages) -> int:
+    """The whole CLI of an orchestrator (the screen, the population study): parse
+    `orchestrator_parser`'s arguments; ``--stage status`` prints ``status(env, runs_dir)``;
+    otherwise ``stages(args)`` runs under `run_stages` (its exit status)."""
+    import sys
+
+    parser = orchestrator_parser(prog, doc, written)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.stage == "status":
+        print(status(args.env, args.runs_dir))
+        return 0
+    # A failed stage: its exit status (`exit_status`), after one line naming it.
+    return run_stages(lambda: stages(args))
+
+
 def shown(command: list[str]) -> str:
     """A command as a user would type it (``python`` for this interpreter)."""
     import sys
 
     return " ".join(["python", *command[1:]] if command[0] == sys.executable else command)
+
+
+def run_command(command: list[str], dry_run: bool) -> None:
+    """Print ``command`` as `shown`, then run it unless ``dry_run`` (an orchestrator's
+    step: the screen's and the population study's; CalledProcessError if it fails)."""
+    import subprocess
+
+    print("$ " + shown(command), flush=True)
+    if not dry_run:
+        subprocess.run(command, check=True)

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -370,27 +369,20 @@ def status(env: str, runs: str = RUNS) -> str:
 
 def main(argv=None) -> int:
     """The CLI: record the rule, train the new members, run the three probes, report."""
-    from experiments.cli_parsing import orchestrator_parser, run_stages, shown
+    from experiments.cli_parsing import orchestrator_main, run_command
 
-    parser = orchestrator_parser("python -m experiments.population", __doc__, "results.md")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    env, runs = args.env, args.runs_dir
-    if args.stage == "status":
-        print(status(env, runs))
-        return 0
-
-    def stages():
+    def stages(args):
+        env, runs = args.env, args.runs_dir
+        if not args.dry_run:
+            prepare(env, runs)
         if args.stage == "all":
             for command in [train_command(env, runs), *probe_commands(env, runs)]:
-                print("$ " + shown(command), flush=True)
-                if not args.dry_run:
-                    subprocess.run(command, check=True)
+                run_command(command, args.dry_run)
         if not args.dry_run:
             print(report(env, runs), end="")
 
-    if not args.dry_run:
-        prepare(env, runs)
-    return run_stages(stages)
+    return orchestrator_main("python -m experiments.population", __doc__, "results.md",
+                             argv, status, stages)
 
 
 if __name__ == "__main__":

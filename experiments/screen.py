@@ -43,13 +43,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
 
 from experiments import probe
-from experiments.cli_parsing import shown
+from experiments.cli_parsing import run_command, shown
 from experiments.probe import RANDOM, SCHEDULES
 
 META_EPISODES = 500
@@ -347,45 +346,33 @@ def status(env: str, runs: str = RUNS) -> str:
     return "\n".join(lines)
 
 
-def _run(command: list[str], dry_run: bool) -> None:
-    print("$ " + shown(command), flush=True)
-    if not dry_run:
-        subprocess.run(command, check=True)
-
-
 def main(argv=None) -> int:
     """The CLI: record the screen, train and score the single-factor cells, then the
     combination if the rule asks for it, and report."""
-    from experiments.cli_parsing import orchestrator_parser, run_stages
+    from experiments.cli_parsing import orchestrator_main
 
-    parser = orchestrator_parser("python -m experiments.screen", __doc__, "screen.md")
-    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    env, runs = args.env, args.runs_dir
-    if args.stage == "status":
-        print(status(env, runs))
-        return 0
-
-    def stages():
+    def stages(args):
+        env, runs = args.env, args.runs_dir
         if not args.dry_run:
             prepare(env, runs)
         if args.stage == "all":
             for cell, options in CELLS.items():
-                _run(train_command(env, cell, options, runs), args.dry_run)
+                run_command(train_command(env, cell, options, runs), args.dry_run)
             for command in probe_commands(env, list(CELLS), runs):
-                _run(command, args.dry_run)
+                run_command(command, args.dry_run)
             if not args.dry_run:
                 result = current_verdict(env, runs)
                 if result["needs_combination"]:
-                    _run(train_command(env, COMBINATION,
-                                       combination_options(result["helping_factors"]), runs),
-                         False)
+                    run_command(train_command(
+                        env, COMBINATION, combination_options(result["helping_factors"]),
+                        runs), False)
                     for command in probe_commands(env, [*CELLS, COMBINATION], runs):
-                        _run(command, False)
+                        run_command(command, False)
         if not args.dry_run:
             print(report(env, runs), end="")
 
-    # A failed stage: its exit status (`exit_status`), after one line naming it.
-    return run_stages(stages)
+    return orchestrator_main("python -m experiments.screen", __doc__, "screen.md", argv,
+                             status, stages)
 
 
 if __name__ == "__main__":
