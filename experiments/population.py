@@ -173,10 +173,13 @@ def selected_member(env: str, validation_scores: dict) -> int | None:
     return max(sorted(rows), key=lambda s: (validation_scores[rows[s]].mean(), -s))
 
 
-def summary(env: str, test_scores: dict, validation_scores: dict) -> dict:
+def summary(env: str, test_scores: dict, validation_scores: dict,
+            train_scores: dict | None = None) -> dict:
     """The rule applied to T's scores (and V's for the selection): every member's row,
     POPULATION, SELECTED and ENSEMBLE, each with its difference to the best schedule and
-    the verdict; None for what is not scored yet."""
+    the verdict; None for what is not scored yet. Each member's and the ensemble's mean
+    on P and V ride along (``home``: {"P", "V"}, None where not scored), as context:
+    the rule judges on T alone."""
     from experiments.report import hierarchical_bootstrap, mean_se, paired_difference
 
     rows, best = member_rows(env), BEST_SCHEDULE[env]
@@ -186,12 +189,15 @@ def summary(env: str, test_scores: dict, validation_scores: dict) -> dict:
            "ensemble": None}
     if baseline is None:
         return out
+    train_scores = train_scores or {}
+    home = lambda row: {name: mean_se(scores[row]) if row in scores else None
+                        for name, scores in (("P", train_scores), ("V", validation_scores))}
     out["best_schedule_score"] = mean_se(baseline)
     for seed, row in rows.items():
         if row in test_scores:
             d = paired_difference(test_scores[row], baseline)
             out["members"][seed] = {"row": row, "score": mean_se(test_scores[row]),
-                                    "minus_best_schedule": d}
+                                    "minus_best_schedule": d, "home": home(row)}
     if len(out["members"]) == len(rows):
         scores = np.stack([test_scores[rows[s]] for s in sorted(rows)])
         level = hierarchical_bootstrap(scores, resamples=RESAMPLES)
@@ -210,7 +216,7 @@ def summary(env: str, test_scores: dict, validation_scores: dict) -> dict:
     if ensemble in test_scores:
         d = paired_difference(test_scores[ensemble], baseline)
         out["ensemble"] = {"score": mean_se(test_scores[ensemble]), "minus_best_schedule": d,
-                           "verdict": verdict(d["ci95"])}
+                           "verdict": verdict(d["ci95"]), "home": home(ensemble)}
     return out
 
 
@@ -223,11 +229,12 @@ def report(env: str, runs: str = RUNS) -> str:
     """``results.md`` / ``results.json`` in ``<runs>/population-<env>`` from the probes'
     reports; the markdown."""
     from experiments import checkpoint
-    from experiments.screen import paper_study, validation_probe_dir
+    from experiments.screen import paper_study, train_probe_dir, validation_probe_dir
 
     record = prepare(env, runs)
     result = summary(env, _scores(test_probe_dir(env, runs)),
-                     _scores(validation_probe_dir(env, runs)))
+                     _scores(validation_probe_dir(env, runs)),
+                     _scores(train_probe_dir(env, runs)))
     paper = _paper_meta(paper_study(env, runs))
     fmt = lambda d: (f"{d['mean']:+.1f} ± {d['se']:.1f} "
                      f"[{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]")
@@ -239,23 +246,26 @@ def report(env: str, runs: str = RUNS) -> str:
              f"{result['best_schedule']}"
              + (f": {score(result['best_schedule_score'])}." if "best_schedule_score" in
                 result else " (not scored yet)."), "",
-             "| row | score on T | minus best schedule on T | verdict |", "|---|---|---|---|"]
+             "| row | score on T | minus best schedule on T | verdict | on P | on V |",
+             "|---|---|---|---|---|---|"]
+    at_home = lambda r: " | ".join(score(r["home"][n]) if r["home"][n] else "not scored"
+                                   for n in ("P", "V"))
     for seed, m in result["members"].items():
         lines.append(f"| member seed {seed} (`{m['row']}`) | {score(m['score'])} | "
-                     f"{fmt(m['minus_best_schedule'])} | |")
+                     f"{fmt(m['minus_best_schedule'])} | | {at_home(m)} |")
     if result["population"]:
         p = result["population"]
         lines.append(f"| **population** (mean of members; hierarchical CI) | "
                      f"{p['score']['mean']:.1f} [{p['score']['ci95'][0]:.1f}, "
                      f"{p['score']['ci95'][1]:.1f}] | {fmt(p['minus_best_schedule'])} | "
-                     f"{p['verdict']} |")
+                     f"{p['verdict']} | | |")
     for name in ("selected", "ensemble"):
         r = result[name]
         if r:
             label = (f"**selected** (seed {r['seed']}, best on V: "
                      f"{score(r['validation'])})" if name == "selected" else "**ensemble**")
             lines.append(f"| {label} | {score(r['score'])} | "
-                         f"{fmt(r['minus_best_schedule'])} | {r['verdict']} |")
+                         f"{fmt(r['minus_best_schedule'])} | {r['verdict']} | {at_home(r)} |")
     if result["population"]:
         spread = result["population"]["spread"]
         lines += ["", f"Members' spread on T: SD {spread['sd']:.1f} of their means, from "

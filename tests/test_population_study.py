@@ -66,6 +66,8 @@ def test_report_applies_the_rule(tmp_path):
     _probe(population.test_probe_dir(env, runs), test)
     _probe(os.path.join(runs, "screen-acrobot", "validation"),
            {row: np.full(32, -100.0 - abs(seed - 2)) for seed, row in rows.items()})
+    _probe(os.path.join(runs, "probe-acrobot-paper-train"),
+           {row: np.full(32, -110.0) for seed, row in rows.items() if seed != 5})
     text = population.report(env, runs)
     with open(os.path.join(population.population_dir(env, runs), "results.json")) as f:
         result = json.load(f)
@@ -77,6 +79,11 @@ def test_report_applies_the_rule(tmp_path):
     assert summary["population"]["verdict"] == "within noise"  # members -20 ... +20
     assert summary["population"]["spread"]["min"] == pytest.approx(schedule.mean() - 20)
     assert "| **selected** (seed 2, best on V: -100.0 ± 0.0) |" in text
+    # P and V ride along as context; a row P has not scored says so.
+    assert summary["members"]["1"]["home"]["V"] == [-101.0, 0.0]
+    assert text.count("| -110.0 ± 0.0 | -10") == 5  # four members and SELECTED
+    assert "| not scored | -103.0 ± 0.0 |" in text
+    assert summary["ensemble"]["home"] == {"P": None, "V": None}
     assert "Not scored yet: nothing." in text
 
 
