@@ -13,6 +13,7 @@ import pytest
 
 from experiments import population
 from experiments.report import hierarchical_bootstrap
+from experiments.screen import train_probe_dir
 
 
 def test_hierarchical_bootstrap_counts_the_members_spread():
@@ -66,7 +67,7 @@ def test_report_applies_the_rule(tmp_path):
     _probe(population.test_probe_dir(env, runs), test)
     _probe(os.path.join(runs, "screen-acrobot", "validation"),
            {row: np.full(32, -100.0 - abs(seed - 2)) for seed, row in rows.items()})
-    _probe(os.path.join(runs, "probe-acrobot-paper-train"),
+    _probe(train_probe_dir(env, runs),
            {row: np.full(32, -110.0) for seed, row in rows.items() if seed != 5})
     text = population.report(env, runs)
     with open(os.path.join(population.population_dir(env, runs), "results.json")) as f:
