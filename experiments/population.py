@@ -210,8 +210,8 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
     seed = selected_member(env, validation_scores)
     if seed is not None and seed in out["members"]:
         chosen = out["members"][seed]
-        out["selected"] = {"seed": seed, "validation": mean_se(validation_scores[rows[seed]]),
-                           **chosen, "verdict": verdict(chosen["minus_best_schedule"]["ci95"])}
+        out["selected"] = {"seed": seed, **chosen,  # its V score: home["V"]
+                           "verdict": verdict(chosen["minus_best_schedule"]["ci95"])}
     ensemble = f"META {ENSEMBLE}"
     if ensemble in test_scores:
         d = paired_difference(test_scores[ensemble], baseline)
@@ -263,7 +263,7 @@ def report(env: str, runs: str = RUNS) -> str:
         r = result[name]
         if r:
             label = (f"**selected** (seed {r['seed']}, best on V: "
-                     f"{score(r['validation'])})" if name == "selected" else "**ensemble**")
+                     f"{score(r['home']['V'])})" if name == "selected" else "**ensemble**")
             lines.append(f"| {label} | {score(r['score'])} | "
                          f"{fmt(r['minus_best_schedule'])} | {r['verdict']} | {at_home(r)} |")
     if result["population"]:

@@ -13,7 +13,7 @@ import pytest
 
 from experiments import population
 from experiments.report import hierarchical_bootstrap
-from experiments.screen import train_probe_dir
+from experiments.screen import train_probe_dir, validation_probe_dir
 
 
 def test_hierarchical_bootstrap_counts_the_members_spread():
@@ -65,7 +65,7 @@ def test_report_applies_the_rule(tmp_path):
     test["META population-ensemble"] = schedule + 30.0
     test["INC-DEC"] = schedule
     _probe(population.test_probe_dir(env, runs), test)
-    _probe(os.path.join(runs, "screen-acrobot", "validation"),
+    _probe(validation_probe_dir(env, runs),
            {row: np.full(32, -100.0 - abs(seed - 2)) for seed, row in rows.items()})
     _probe(train_probe_dir(env, runs),
            {row: np.full(32, -110.0) for seed, row in rows.items() if seed != 5})
@@ -133,7 +133,7 @@ def test_table_1_tools_read_a_population_study(tmp_path):
     test = {row: k0 + 20.0 + 2.0 * seed for seed, row in rows.items()}
     test.update({"K=0": k0, "INC-DEC": k0 + 30.0, "META population-ensemble": k0 + 25.0})
     _probe(population.test_probe_dir(env, runs), test)
-    _probe(os.path.join(runs, "screen-acrobot", "validation"),
+    _probe(validation_probe_dir(env, runs),
            {row: np.full(32, -100.0 + seed) for seed, row in rows.items()})  # seed 5 best
     population.report(env, runs)
     directory = population.population_dir(env, runs)
