@@ -180,7 +180,8 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
     the verdict; None for what is not scored yet. Each member's and the ensemble's mean
     on P and V ride along (``home``: {"P", "V"}, None where not scored), as context:
     the rule judges on T alone."""
-    from experiments.report import hierarchical_bootstrap, mean_se, paired_difference
+    from experiments.report import (hierarchical_bootstrap, mean_se, member_effect,
+                                    paired_difference)
 
     rows, best = member_rows(env), BEST_SCHEDULE[env]
     baseline = test_scores.get(best)
@@ -206,7 +207,14 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
         out["population"] = {"score": level, "minus_best_schedule": d,
                              "verdict": verdict(d["ci95"]),
                              "spread": {"sd": float(means.std(ddof=1)),
-                                        "min": float(means.min()), "max": float(means.max())}}
+                                        "min": float(means.min()), "max": float(means.max())},
+                             # beyond the rule (descriptive): is the spread the meta-seed?
+                             "member_effect": member_effect(scores)}
+    # beyond the rule (descriptive): the meta-seed's effect at home, where SELECTED chose
+    out["member_effect_home"] = {
+        name: member_effect(np.stack([scores[rows[s]] for s in sorted(rows)]))
+        for name, scores in (("P", train_scores), ("V", validation_scores))
+        if all(row in scores for row in rows.values())}
     seed = selected_member(env, validation_scores)
     if seed is not None and seed in out["members"]:
         chosen = out["members"][seed]
@@ -273,6 +281,12 @@ def report(env: str, runs: str = RUNS) -> str:
                   + (f" The paper study's single META (2000 meta-episodes, seed 0): "
                      f"{paper:.1f}, " + _placed(paper, spread) + "." if paper is not None
                      else "")]
+        effects = {"T": result["population"]["member_effect"],
+                   **result.get("member_effect_home", {})}
+        lines.append("Beyond the rule (descriptive): the meta-seed's SD once run noise is "
+                     "taken out (two-way ANOVA, runs as blocks): " + "; ".join(
+                         f"{name} {e['sd_between']:.1f} (F = {e['f']:.2f}, p = {e['p']:.3f})"
+                         for name, e in effects.items()) + ".")
     lines += ["", "Not scored yet: " + (", ".join(
         n for n in ("population", "selected", "ensemble") if not result[n]) or "nothing") + "."]
     text = "\n".join(lines) + "\n"
@@ -302,7 +316,8 @@ def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
     the rows are POPULATION (hierarchical CI), SELECTED and ENSEMBLE as far as they are
     scored, and with ``members`` one row per member after them. ValueError if T has no
     member or no ``baseline`` row yet."""
-    from experiments.report import hierarchical_bootstrap, mean_se, paired_difference
+    from experiments.report import (hierarchical_bootstrap, mean_se, member_effect,
+                                    paired_difference)
     from experiments.screen import validation_probe_dir
 
     with open(os.path.join(directory, "config.json")) as f:

@@ -94,6 +94,33 @@ def hierarchical_bootstrap(scores, baseline=None, resamples: int = BOOTSTRAP_RES
             "se": float(means.std(ddof=1)), "ci95": [float(low), float(high)]}
 
 
+def member_effect(scores) -> dict:
+    """How much of a population's spread is the meta-seed rather than run noise, from
+    ``scores [S, n]`` on common evaluation seeds (member s, run i): the two-way ANOVA
+    with runs as blocks (each run's env params and seed shared by every member), so a
+    run's luck cancels. Returns the F statistic of the member effect, its p-value
+    (F with S - 1 and (S - 1)(n - 1) degrees of freedom), and the meta-seed's SD as the
+    random-effects estimate ``sqrt(max(0, (MS_members - MS_error) / n))``: the spread of
+    the members' means that would remain with infinitely many runs."""
+    from scipy import stats
+
+    x = np.asarray(scores, np.float64)
+    if x.ndim != 2 or min(x.shape) < 2:
+        raise ValueError(f"member_effect needs scores [members >= 2, runs >= 2], got "
+                         f"shape {x.shape}")
+    members, runs = x.shape
+    grand = x.mean()
+    member_means, run_means = x.mean(axis=1), x.mean(axis=0)
+    residual = x - member_means[:, None] - run_means[None, :] + grand
+    df_members, df_error = members - 1, (members - 1) * (runs - 1)
+    ms_members = runs * ((member_means - grand) ** 2).sum() / df_members
+    ms_error = (residual ** 2).sum() / df_error
+    f = ms_members / ms_error if ms_error > 0 else float("inf")
+    return {"members": int(members), "n": int(runs), "f": float(f),
+            "p": float(stats.f.sf(f, df_members, df_error)),
+            "sd_between": float(np.sqrt(max(0.0, (ms_members - ms_error) / runs)))}
+
+
 # The model-free baseline that the paired gains of rollouts are measured against.
 MODEL_FREE = "K=0"
 

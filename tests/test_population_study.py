@@ -1,6 +1,6 @@
 """The population study's statistics and report (`experiments.population`,
-`experiments.report.hierarchical_bootstrap`) on hand-made probe reports: closed-form
-bootstrap spreads, the selection from V, the verdicts, the commands. Nothing is
+`experiments.report.hierarchical_bootstrap`, `member_effect`) on hand-made probe reports:
+closed-form bootstrap spreads and ANOVA, the selection from V, the verdicts, the commands. Nothing is
 compiled."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import population
-from experiments.report import hierarchical_bootstrap
+from experiments.report import hierarchical_bootstrap, member_effect
 from experiments.screen import train_probe_dir, validation_probe_dir
 
 
@@ -42,6 +42,29 @@ def test_hierarchical_bootstrap_pairs_with_a_baseline():
     d = hierarchical_bootstrap(scores, baseline)
     assert d["mean"] == pytest.approx(5.0)
     assert 3.0 <= d["ci95"][0] <= d["ci95"][1] <= 7.0  # the runs' noise is gone
+
+
+def test_member_effect_closed_form():
+    """2 members x 2 runs by hand: grand mean 3, member means 1.5 / 4.5, run means 2 / 4;
+    MS_members 9, MS_error 1 (residuals +-0.5), so F = 9, sd_between = sqrt((9 - 1) / 2)
+    = 2, and F(1, 1)'s survival at 9 is 1 - (2 / pi) atan(3)."""
+    effect = member_effect([[1.0, 2.0], [3.0, 6.0]])
+    assert effect["f"] == pytest.approx(9.0)
+    assert effect["sd_between"] == pytest.approx(2.0)
+    assert effect["p"] == pytest.approx(1 - 2 / np.pi * np.arctan(3.0))
+
+
+def test_member_effect_blocks_out_each_runs_luck():
+    """A per-run offset (a run's env params, shared by every member) changes nothing; no
+    member effect leaves p large where the members' means differ by noise alone."""
+    rng = np.random.default_rng(3)
+    scores = rng.normal(0.0, 5.0, (5, 100)) + np.array([0.0, 2.0, 4.0, 6.0, 8.0])[:, None]
+    luck = rng.normal(0.0, 50.0, 100)
+    assert member_effect(scores + luck) == pytest.approx(member_effect(scores))
+    assert member_effect(scores)["p"] < 1e-6
+    assert member_effect(rng.normal(0.0, 5.0, (5, 100)) + luck)["p"] > 0.01
+    with pytest.raises(ValueError, match="members >= 2"):
+        member_effect(np.zeros((1, 10)))
 
 
 def _probe(directory, scores):
