@@ -225,6 +225,9 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
         d = paired_difference(test_scores[ensemble], baseline)
         out["ensemble"] = {"score": mean_se(test_scores[ensemble]), "minus_best_schedule": d,
                            "verdict": verdict(d["ci95"]), "home": home(ensemble)}
+        if len(out["members"]) == len(rows):  # beyond the rule: vs its members, run by run
+            out["ensemble"]["minus_members_mean"] = paired_difference(
+                test_scores[ensemble], scores.mean(axis=0))
     return out
 
 
@@ -287,6 +290,9 @@ def report(env: str, runs: str = RUNS) -> str:
                      "taken out (two-way ANOVA, runs as blocks): " + "; ".join(
                          f"{name} {e['sd_between']:.1f} (F = {e['f']:.2f}, p = {e['p']:.3f})"
                          for name, e in effects.items()) + ".")
+    if result["ensemble"] and "minus_members_mean" in result["ensemble"]:
+        lines.append("The ensemble minus the members' mean on T, run by run: "
+                     f"{fmt(result['ensemble']['minus_members_mean'])}.")
     lines += ["", "Not scored yet: " + (", ".join(
         n for n in ("population", "selected", "ensemble") if not result[n]) or "nothing") + "."]
     text = "\n".join(lines) + "\n"

@@ -108,6 +108,12 @@ def test_report_applies_the_rule(tmp_path):
     assert text.count("| -110.0 ± 0.0 | -10") == 5  # four members and SELECTED
     assert "| not scored | -103.0 ± 0.0 |" in text
     assert summary["ensemble"]["home"] == {"P": None, "V": None}
+    # Beyond the rule: the ensemble against its members' mean (0 here), run by run; the
+    # meta-seed's effect where every member has scores (V, not P).
+    assert summary["ensemble"]["minus_members_mean"]["mean"] == pytest.approx(30.0)
+    assert "members' mean on T, run by run: +30.0 ± 0.0" in text
+    assert sorted(summary["member_effect_home"]) == ["V"]
+    assert summary["population"]["member_effect"]["p"] == 0.0  # offsets without noise
     assert "Not scored yet: nothing." in text
 
 
