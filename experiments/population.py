@@ -181,7 +181,7 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
     on P and V ride along (``home``: {"P", "V"}, None where not scored), as context:
     the rule judges on T alone."""
     from experiments.report import (hierarchical_bootstrap, mean_se, member_effect,
-                                    paired_difference)
+                                    members_t_interval, paired_difference)
 
     rows, best = member_rows(env), BEST_SCHEDULE[env]
     baseline = test_scores.get(best)
@@ -209,7 +209,8 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
                              "spread": {"sd": float(means.std(ddof=1)),
                                         "min": float(means.min()), "max": float(means.max())},
                              # beyond the rule (descriptive): is the spread the meta-seed?
-                             "member_effect": member_effect(scores)}
+                             "member_effect": member_effect(scores),
+                             "minus_best_schedule_t": members_t_interval(scores, baseline)}
     # beyond the rule (descriptive): the meta-seed's effect at home, where SELECTED chose
     out["member_effect_home"] = {
         name: member_effect(np.stack([scores[rows[s]] for s in sorted(rows)]))
@@ -290,6 +291,10 @@ def report(env: str, runs: str = RUNS) -> str:
                      "taken out (two-way ANOVA, runs as blocks): " + "; ".join(
                          f"{name} {e['sd_between']:.1f} (F = {e['f']:.2f}, p = {e['p']:.3f})"
                          for name, e in effects.items()) + ".")
+        t = result["population"]["minus_best_schedule_t"]
+        lines.append(f"The population minus the best schedule by a t-interval over the "
+                     f"{t['members']} members' paired means (a check on the hierarchical "
+                     f"CI, narrow with few members): {fmt(t)}.")
     if result["ensemble"] and "minus_members_mean" in result["ensemble"]:
         lines.append("The ensemble minus the members' mean on T, run by run: "
                      f"{fmt(result['ensemble']['minus_members_mean'])}.")
@@ -323,7 +328,7 @@ def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
     scored, and with ``members`` one row per member after them. ValueError if T has no
     member or no ``baseline`` row yet."""
     from experiments.report import (hierarchical_bootstrap, mean_se, member_effect,
-                                    paired_difference)
+                                    members_t_interval, paired_difference)
     from experiments.screen import validation_probe_dir
 
     with open(os.path.join(directory, "config.json")) as f:

@@ -121,6 +121,26 @@ def member_effect(scores) -> dict:
             "sd_between": float(np.sqrt(max(0.0, (ms_members - ms_error) / runs)))}
 
 
+def members_t_interval(scores, baseline=None, confidence: float = 0.95) -> dict:
+    """The Student-t interval over members of their mean scores (minus ``baseline`` run
+    by run where given), ``scores [S, n]``: each member one draw of the meta-seed, its
+    runs averaged first. A check beside `hierarchical_bootstrap`, whose resampling of
+    few members is narrow (a bootstrap draw's variance is (S - 1) / S of the sample's)."""
+    from scipy import stats
+
+    x = np.asarray(scores, np.float64)
+    if baseline is not None:
+        x = x - np.asarray(baseline, np.float64)[None, : x.shape[1]]
+    if x.ndim != 2 or x.shape[0] < 2:
+        raise ValueError(f"members_t_interval needs scores [members >= 2, runs], got "
+                         f"shape {x.shape}")
+    means = x.mean(axis=1)
+    se = float(means.std(ddof=1) / np.sqrt(len(means)))
+    half = float(stats.t.ppf(0.5 + confidence / 2, len(means) - 1)) * se
+    return {"members": int(len(means)), "mean": float(means.mean()), "se": se,
+            "ci95": [float(means.mean() - half), float(means.mean() + half)]}
+
+
 # The model-free baseline that the paired gains of rollouts are measured against.
 MODEL_FREE = "K=0"
 

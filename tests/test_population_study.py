@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import population
-from experiments.report import hierarchical_bootstrap, member_effect
+from experiments.report import hierarchical_bootstrap, member_effect, members_t_interval
 from experiments.screen import train_probe_dir, validation_probe_dir
 
 
@@ -65,6 +65,21 @@ def test_member_effect_blocks_out_each_runs_luck():
     assert member_effect(rng.normal(0.0, 5.0, (5, 100)) + luck)["p"] > 0.01
     with pytest.raises(ValueError, match="members >= 2"):
         member_effect(np.zeros((1, 10)))
+
+
+def test_members_t_interval_closed_form():
+    """Members' paired means -2, 0, +2 (each run 5 above or below its member's mean):
+    mean 0, SE 2 / sqrt(3), half-width t(0.975, 2) = 4.303 times it."""
+    baseline = np.linspace(-150.0, -100.0, 10)
+    noise = np.tile([5.0, -5.0], 5)
+    scores = baseline[None] + np.array([[-2.0], [0.0], [2.0]]) + noise[None]
+    t = members_t_interval(scores, baseline)
+    half = 4.302653 * 2.0 / np.sqrt(3.0)
+    assert t["mean"] == pytest.approx(0.0, abs=1e-12)
+    assert t["se"] == pytest.approx(2.0 / np.sqrt(3.0))
+    assert t["ci95"] == pytest.approx([-half, half], rel=1e-6)
+    with pytest.raises(ValueError, match="members >= 2"):
+        members_t_interval(np.zeros((1, 10)))
 
 
 def _probe(directory, scores):
