@@ -100,7 +100,9 @@ def figure(directories: list[str], out: str = DEFAULT_OUT, members: bool = False
             style = styles[study["label"]]
             ax.errorbar(xs, means, yerr=errors, fmt=markers[style % len(markers)],
                         color=f"C{style}", capsize=3,
-                        label=f"{study['label']} (n = {study['n']}): mean, 95% bootstrap CI")
+                        label=f"{study['label']} (n = {study['n']})"
+                        # a population's label names its own (hierarchical) CI
+                        + ("" if "CI" in study["label"] else ": mean, 95% bootstrap CI"))
         if env["paper"] is not None:
             i = series - 1
             pairs = [(j + (i - (series - 1) / 2) * width, env["paper"][a])
