@@ -319,11 +319,17 @@ def is_population_study(directory: str) -> bool:
         return "population" in json.load(f)
 
 
+# What a `table_rows` row's CI resamples, as the Table 1 tools say it.
+INTERVALS = {"runs": "95% bootstrap CI over runs",
+             "hierarchical": "hierarchical 95% CI over members and runs"}
+
+
 def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
     """A population study's META rows on T for the Table 1 tools, each against
     ``baseline`` (a schedule row of T, e.g. ``K=0`` or the best schedule), paired run by
-    run: ``{"env", "record", "rows": [{"label", "n", "score": {mean, se} (the
-    population's with its hierarchical ci95), "against": the paired difference}]}``;
+    run: ``{"env", "record", "rows": [{"label", "n", "interval", "score": {mean, se}
+    (the population's with its hierarchical ci95), "against": the paired difference}]}``,
+    ``interval`` naming what a row's CI resamples (`INTERVALS`);
     the rows are POPULATION (hierarchical CI), SELECTED and ENSEMBLE as far as they are
     scored, and with ``members`` one row per member after them. ValueError if T has no
     member or no ``baseline`` row yet."""
@@ -345,8 +351,8 @@ def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
     out = []
     if len(scored) == len(rows):
         stacked = np.stack([test[rows[s]] for s in sorted(rows)])
-        out.append({"label": f"population of {len(rows)} (mean of members, hierarchical "
-                             "95% CI)", "n": stacked.shape[1],
+        out.append({"label": f"population of {len(rows)} (mean of members)",
+                    "interval": "hierarchical", "n": stacked.shape[1],
                     "score": hierarchical_bootstrap(stacked, resamples=RESAMPLES),
                     "against": hierarchical_bootstrap(stacked, base, resamples=RESAMPLES)})
     seed = selected_member(env, _scores(validation_probe_dir(env, runs)))
@@ -357,7 +363,8 @@ def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
         named += [(f"member seed {s}", rows[s]) for s in sorted(scored)]
     for label, row in named:
         mean, se = mean_se(test[row])
-        out.append({"label": label, "n": len(test[row]), "score": {"mean": mean, "se": se},
+        out.append({"label": label, "interval": "runs", "n": len(test[row]),
+                    "score": {"mean": mean, "se": se},
                     "against": paired_difference(test[row], base)})
     return {"env": env, "record": record, "rows": out}
 

@@ -188,7 +188,9 @@ def test_table_1_tools_read_a_population_study(tmp_path):
     assert len(lines) == 3 and "| META |" in text.splitlines()[0]
     stacked = np.stack([test[rows[s]] for s in sorted(rows)])
     want = hierarchical_bootstrap(stacked, resamples=population.RESAMPLES)
-    assert lines[0].startswith("| Acrobot, ours, META population of 5 (mean of members")
+    assert lines[0].startswith("| Acrobot, ours, META population of 5 (mean of members) "
+                               "(n = 100, hierarchical 95% CI over members and runs; ")
+    assert "hierarchical" not in lines[1] + lines[2]
     assert lines[0].endswith(f"| {want['mean']:.1f} [{want['ci95'][0]:.1f}, "
                              f"{want['ci95'][1]:.1f}] |")
     assert "META selected (seed 5, best on V)" in lines[1]
@@ -198,6 +200,8 @@ def test_table_1_tools_read_a_population_study(tmp_path):
                 if line.startswith("| Acrobot")]) == 3 + 5
     data = results_figure.differences([directory])["acrobot"]
     assert data["approaches"] == ["META"] and len(data["studies"]) == 3
+    assert [s["interval"] for s in data["studies"]] == [
+        population.INTERVALS[kind] for kind in ("hierarchical", "runs", "runs")]
     gain = data["studies"][0]["paired"]["META"]  # the population minus K = 0
     assert gain["mean"] == pytest.approx(20.0 + 2.0 * 3)
     assert gain == hierarchical_bootstrap(stacked, k0, resamples=population.RESAMPLES)

@@ -31,6 +31,7 @@ def test_differences_are_paired_to_k0_and_the_papers_means():
     assert acrobot["approaches"] == ["K=16", "K=32", "DEC", "INC", "INC-DEC", "META"]
     (study,) = acrobot["studies"]
     assert study["label"] == "ours, as-is model" and study["n"] == 16
+    assert study["interval"] == "95% bootstrap CI over runs"
     with open(os.path.join(SMALL[0], "results.json")) as f:
         runs = json.load(f)["runs"]
     for a, paired in study["paired"].items():

@@ -32,13 +32,14 @@ DEFAULT_OUT = os.path.join("docs", "figures", "table1.png")
 
 
 def differences(directories: list[str], members: bool = False) -> dict:
-    """``{env: {"approaches": [...], "studies": [{"label", "n", "paired": {approach:
-    paired_difference}}], "paper": {approach: mean difference} or None}}`` of the
+    """``{env: {"approaches": [...], "studies": [{"label", "n", "interval" (what its CIs
+    resample, in words), "paired": {approach: paired_difference}}], "paper": {approach:
+    mean difference} or None}}`` of the
     studies in ``directories`` (ValueError for a directory that is not a reported study
     or a study without K = 0). A population study's directory adds one series per row
     of `experiments.population.table_rows` against its K = 0 (the population's CI
     hierarchical), META only; each member too with ``members``."""
-    from experiments.population import is_population_study, table_rows
+    from experiments.population import INTERVALS, is_population_study, table_rows
 
     out: dict = {}
     for directory in directories:
@@ -48,6 +49,7 @@ def differences(directories: list[str], members: bool = False) -> dict:
                                               "paper": None})
             env["approaches"] += [a for a in ["META"] if a not in env["approaches"]]
             env["studies"] += [{"label": f"ours, META {row['label']}", "n": row["n"],
+                                "interval": INTERVALS[row["interval"]],
                                 "paired": {"META": row["against"]}} for row in got["rows"]]
             continue
         results, record = load_study(directory)
@@ -62,7 +64,7 @@ def differences(directories: list[str], members: bool = False) -> dict:
         label = f"ours, {model_label(record['study']['dyna'])}"
         if any(study["label"] == label for study in env["studies"]):  # the same model again
             label += f" ({os.path.basename(os.path.normpath(directory))})"
-        env["studies"].append({"label": label,
+        env["studies"].append({"label": label, "interval": INTERVALS["runs"],
                                "n": min(p["n"] for p in paired.values()) if paired else 0,
                                "paired": paired})
         paper = results.get("paper")
@@ -100,9 +102,8 @@ def figure(directories: list[str], out: str = DEFAULT_OUT, members: bool = False
             style = styles[study["label"]]
             ax.errorbar(xs, means, yerr=errors, fmt=markers[style % len(markers)],
                         color=f"C{style}", capsize=3,
-                        label=f"{study['label']} (n = {study['n']})"
-                        # a population's label names its own (hierarchical) CI
-                        + ("" if "CI" in study["label"] else ": mean, 95% bootstrap CI"))
+                        label=f"{study['label']} (n = {study['n']}): mean, "
+                              f"{study['interval']}")
         if env["paper"] is not None:
             i = series - 1
             pairs = [(j + (i - (series - 1) / 2) * width, env["paper"][a])

@@ -75,7 +75,7 @@ def population_lines(directory: str, approaches: list[str], members: bool = Fals
     """``(env, rows)``: a population study's META rows (`experiments.population.table_rows`:
     the population with its hierarchical 95% CI, selected, ensemble; each member with
     ``members``) as table rows, the META column filled, the others ``-``."""
-    from experiments.population import BEST_SCHEDULE, table_rows
+    from experiments.population import BEST_SCHEDULE, INTERVALS, table_rows
 
     with open(os.path.join(directory, "config.json")) as f:
         env_id = json.load(f)["population"]["env"]
@@ -87,10 +87,13 @@ def population_lines(directory: str, approaches: list[str], members: bool = Fals
     lines = []
     for row in got["rows"]:
         score = row["score"]
+        # a population's cell is its hierarchical CI, the others mean ± se over runs
+        hierarchical = row["interval"] == "hierarchical"
         cell = (f"{score['mean']:.1f} [{score['ci95'][0]:.1f}, {score['ci95'][1]:.1f}]"
-                if "ci95" in score else f"{score['mean']:.1f} ± {score['se']:.1f}")
+                if hierarchical else f"{score['mean']:.1f} ± {score['se']:.1f}")
         cells = [cell if a == "META" else "-" for a in approaches]
-        lines.append(f"| {env}, ours, META {row['label']} (n = {row['n']}, {info}) | "
+        kind = f"{INTERVALS[row['interval']]}; " if hierarchical else ""
+        lines.append(f"| {env}, ours, META {row['label']} (n = {row['n']}, {kind}{info}) | "
                      + " | ".join(cells) + " |")
     return env_id, lines
 
