@@ -1,4 +1,4 @@
-"""What the model-fidelity options and diagnostics cost: one K = 16 decision, A/B (issue 24).
+"""What the model-fidelity options and diagnostics cost: one K = 16 decision, A/B.
 
 Times one decision (``dyna.phase`` then ``dyna.plan(16)``, `harness.decision`) of a batch
 of ``B`` paper-budget runs on ``paper-train``, split over one XLA CPU device per core, for

@@ -1,4 +1,4 @@
-"""The model-fidelity ablation on ``paper-train`` (issue 24): which model do rollouts trust?
+"""The model-fidelity ablation on ``paper-train``: which model do rollouts trust?
 
     python -m experiments.ablation --env acrobot            # paper budget, n = 32 (~1-2 h)
     python -m experiments.ablation --env acrobot --preset smoke --runs 2 --batch-size 2 \\

@@ -1,4 +1,4 @@
-"""The ablation's report: paired differences, the selection rule, diagnostics (issue 24).
+"""The ablation's report: paired differences, the selection rule, diagnostics.
 
 A pure function of the checkpoint (like `experiments.report`, it is left out of the code
 fingerprint, so it may be re-run under newer code). Writes ``ablation.md``,

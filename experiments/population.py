@@ -1,4 +1,4 @@
-"""A population of metareasoners (issue 56): the meta-training seed counted in every META
+"""A population of metareasoners: the meta-training seed counted in every META
 number, and Table 1 asked again.
 
     python -m experiments.population --env acrobot --dry-run       # the commands, in order

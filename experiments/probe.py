@@ -1,5 +1,5 @@
 """Where does META lose? Score studies' greedy metareasoners beside random meta-actions and
-the schedules, on any env params, with seeds no study uses (issue 41). The probe's
+the schedules, on any env params, with seeds no study uses. The probe's
 computation (its rows, seeds, resume and report); `tools.meta_probe` is its CLI (`main`),
 and `experiments.screen` builds on it.
 

@@ -509,7 +509,7 @@ HORIZONS = (1, 2, 4, 8, 16, 32)  # rlmeta.diagnostics.HORIZONS (no jax import he
 
 
 def has_diagnostics(records: dict) -> bool:
-    """Whether a cell's records carry the model diagnostics (studies before issue 24 do not)."""
+    """Whether a cell's records carry the model diagnostics (older studies' do not)."""
     return "stats.kstep_state_error_1" in records
 
 

@@ -1,4 +1,4 @@
-"""The metareasoner screen (issue 41): which of the options beyond the paper makes META
+"""The metareasoner screen: which of the options beyond the paper makes META
 learn on its training env and carry over to envs it did not train on?
 
     python -m experiments.screen --env acrobot            # every stage, resumable

@@ -1,4 +1,4 @@
-"""The testbed with a known answer (issue 57): its calibration to the committed studies,
+"""The testbed with a known answer: its calibration to the committed studies,
 and the sweep of what the paper's meta-DQN finds in it.
 
     python -m experiments.testbed calibrate    # runs/testbed/calibration.json (seconds)
@@ -407,7 +407,7 @@ def knob_sweep(calibration: str, out: str, meta_seeds: int, knobs: dict, eval_ru
     return record
 
 
-# The design screen (issue 57, item 4): which choice, if any, closes the gap at the
+# The design screen: which choice, if any, closes the gap at the
 # calibrated noise. Cells: the paper's configuration and one change each.
 SCREEN_SEED = 6_200_017  # screening meta-seeds SCREEN_SEED + s (the same in every cell)
 CONFIRM_SEED = 6_300_019  # the confirmation's fresh meta-seeds and evaluation runs

@@ -1,4 +1,4 @@
-"""Diagnostics of a learned dynamics model: can its rollouts be trusted? (issue 24)
+"""Diagnostics of a learned dynamics model: can its rollouts be trusted?
 
 Pure functions over arrays; `rlmeta.dyna` computes them at every phase end on the run's
 real buffer D and reports them in `PhaseStats` (and the planning's in `PlanStats`):

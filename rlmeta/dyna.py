@@ -22,7 +22,7 @@ unbatched (``in_axes=None``: the planning `lax.cond` stays a real branch) or per
 K is clipped to ``[0, config.max_rollout_length]``, the one cap on K (schedules, the
 meta-MDP and the report take it from the config); `PlanStats` records the K used.
 
-Model fidelity (issue 24; docs/protocol.md): every model step of a rollout, in planning,
+Model fidelity (docs/protocol.md): every model step of a rollout, in planning,
 in the model-error statistics and in the k-step diagnostics alike, goes through
 ``model_step``: the model's prediction, projected onto the env's declared observation
 structure if ``project_observations`` (`rlmeta.envs.structure`), and ended by the env's
@@ -67,7 +67,7 @@ from rlmeta.model import (VALIDATION_EVERY, Model, ModelConfig, ModelState,
 
 PAPER_TOTAL_STEPS = {"mountaincar": 150_000, "acrobot": 120_000}
 
-# Named sets of the model-fidelity options (the rows of issue 24's ablation): the
+# Named sets of the model-fidelity options (the rows of the model-fidelity ablation): the
 # DynaConfig fields each sets, dotted for the model's (`DynaConfig.with_model_variant`).
 # "as-is" is the paper's literal model; known termination is an upper bound, a deviation
 # from the paper, never a default.

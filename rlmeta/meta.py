@@ -11,13 +11,13 @@ of B meta-states at once. `make_meta_trainer` returns a pure function that plays
 batch of B meta-episodes (B `vmap`ped inner runs with their own seeds) and learns from
 every decision's B transitions; the caller loops over batches and checkpoints between.
 
-Three options beyond the paper (issue 41; `MetaConfig`, all off by default, so the
+Three options beyond the paper (`MetaConfig`, all off by default, so the
 default trainer is the paper's): exploring starts (each training meta-episode begins at
 a random K on the UP ladder), per-run env params (`MetaTrainer.play_per_run_params`, for
 domain-randomised meta-training: `rlmeta.envs.randomise`), and a meta-state that also
 sees the model's error (`error_features`: the open-loop state error at the current K and
 at fixed horizons, and the terminal rule's recall, from the phase's diagnostics). One
-more for the testbed's design screen (issue 57): ``rollout_length_actions="direct"``,
+more for the testbed's design screen: ``rollout_length_actions="direct"``,
 one meta-action per K instead of UP / DOWN / NOOP.
 """
 
@@ -166,7 +166,7 @@ class MetaConfig:
         `error_features` (10 in all). Needs ``DynaConfig.diagnostics``. Off: the paper.
       rollout_length_actions: ``steps``, the paper's UP / DOWN / NOOP on K; or
         ``direct``, one meta-action per K of `up_ladder`, chosen outright whatever the K
-        before (`next_rollout_length`; the testbed's design screen, issue 57). Steps:
+        before (`next_rollout_length`; the testbed's design screen). Steps:
         the paper.
       population: S, metareasoners meta-trained side by side as one program
         (`make_population`: every learning state and run gets a leading member axis).

@@ -1,4 +1,4 @@
-"""A synthetic inner process with a known answer (issue 57): can the metareasoner find a
+"""A synthetic inner process with a known answer: can the metareasoner find a
 policy that beats every schedule, at a given noise, in a given number of meta-episodes?
 
 It offers what the metareasoner sees of a Dyna-DQN run (`InnerProcess` in `rlmeta.meta`):

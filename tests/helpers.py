@@ -61,7 +61,7 @@ def check_outputs(out, env_name, paper=True):
     with open(os.path.join(out, "phases.csv")) as f:
         phases = list(csv.DictReader(f))
     assert len(phases) == 7 * 2 * 3
-    # Every phase carries the model diagnostics (issue 24).
+    # Every phase carries the model diagnostics.
     for field in ("terminal_recall", "terminal_precision", "one_step_state_error",
                   "kstep_state_error_1", "kstep_state_error_32", "kstep_unit_circle_error_16"):
         assert all(row[field] != "" for row in phases), field

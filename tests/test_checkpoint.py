@@ -1,4 +1,4 @@
-"""`experiments.checkpoint`: one generation back (issue 42). Every save keeps the file it
+"""`experiments.checkpoint`: one generation back. Every save keeps the file it
 replaces as ``.prev``; a damaged latest file (a flipped byte, a truncation, a lost file)
 falls back to it with a one-line warning, the bad file kept as ``.corrupt-<UTC time>``;
 read-only loads change nothing; two bad files are an error that changes nothing.

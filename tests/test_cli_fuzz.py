@@ -1,4 +1,4 @@
-"""The study CLI fuzzed (issue 42): values drawn by hypothesis for every numeric option
+"""The study CLI fuzzed: values drawn by hypothesis for every numeric option
 and for the env-params overrides (negative, zero, huge, NaN, inf, non-numbers, floats for
 ints, malformed lists). Each is refused (exit 2, one line naming the option, nothing
 written) or valid by the config classes' own checks, and then parsed to that value.
@@ -179,7 +179,7 @@ def test_env_params_overrides_are_refused_or_valid(data, capsys):
     (["--test-env-params", "max_steps_in_episode=1e99"], "must be an int in [-2147483648, "),
 ])
 def test_parse_errors_name_the_option_and_what_it_expects(argv, message, capsys):
-    """The messages themselves, for the issue's examples and one of each kind."""
+    """The messages themselves, for a few hand-picked examples and one of each kind."""
     code, err, written = _main([*SMOKE, *argv], capsys)
     assert code == 2 and not written
     assert err.startswith("error: ") and err.count("\n") == 1, err

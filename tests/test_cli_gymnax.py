@@ -1,4 +1,4 @@
-"""`--env gymnax:<id>` (issue 26): a CartPole-v1 smoke study end to end, params
+"""`--env gymnax:<id>`: a CartPole-v1 smoke study end to end, params
 overrides recorded and applied, and the refusals (before any compute, nothing written)."""
 
 from __future__ import annotations

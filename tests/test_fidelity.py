@@ -1,4 +1,4 @@
-"""Model fidelity (issue 24): observation structure, terminal options, diagnostics.
+"""Model fidelity: observation structure, terminal options, diagnostics.
 
 Checked against closed-form answers (an exact model has zero k-step error, a model with a
 constant offset has error k x offset), against the envs' own functions (the goal test on

@@ -2,7 +2,7 @@
 (and, from the same batch, different seeds give different runs, and the batch sharded
 over several devices gives the same runs).
 
-Guards optimisations (issue 5): a change to the inner loop that is meant to be a pure
+Guards optimisations: a change to the inner loop that is meant to be a pure
 speed-up must leave these results unchanged. Tolerance: integer statistics exactly,
 floats to a relative 1e-5 (documented in docs/protocol.md), since a re-ordered float
 reduction in a changed kernel may move the last bits without changing the algorithm, and
@@ -153,7 +153,7 @@ def test_different_seeds_are_different_runs(batch):
 
 def test_sharded_batch_equals_single_device(batch):
     """The same batch split over 3 of the 4 CPU devices (tests/conftest.py), one run per
-    device, equals the single-device batch (issue 5): integer statistics exactly, floats
+    device, equals the single-device batch: integer statistics exactly, floats
     to the tolerance of batched-kernel rounding."""
     mesh = batch_mesh(len(SEEDS))
     assert mesh.size == 3

@@ -1,4 +1,4 @@
-"""The metareasoner's options beyond the paper (issue 41): exploring starts, per-run env
+"""The metareasoner's options beyond the paper: exploring starts, per-run env
 params (domain randomisation) and the model-error meta-state; against hand-worked cases,
 the paper's trainer, and themselves (determinism, vmap-invariance)."""
 

@@ -1,4 +1,4 @@
-"""Bad input and faults (issue 15): every config field range-checked, output-path errors,
+"""Bad input and faults: every config field range-checked, output-path errors,
 no space left while checkpointing, one process per study directory, code fingerprint.
 
 All in-process and before any jit compile: the study stages are replaced by stubs where a

@@ -15,7 +15,7 @@ Reads the checkpoints of finished studies (`experiments.run`) and ablations
   among those that reached the goal in training and among those that never did;
 - the fraction whose greedy learning-curve evaluation (at each phase end) ever reaches the
   goal, and does at the last phase;
-- with the model diagnostics (runs made after issue 24): the rollouts' terminal recall and
+- with the model diagnostics (runs that have them): the rollouts' terminal recall and
   true goal rate on D's validation rows at the phase where the goal was first reached and
   at the last phase.
 """

@@ -1,4 +1,4 @@
-"""Domain randomisation: the distribution of env params that each env declares (issue 41).
+"""Domain randomisation: the distribution of env params that each env declares.
 
 A domain-randomised meta-training (`rlmeta.meta.MetaConfig.domain_randomisation`) gives
 every meta-episode's inner run its own env params, drawn from its env's distribution
