@@ -338,3 +338,79 @@ def answers(config: TestbedConfig, params: TestbedParams) -> dict:
     return {"optimum": score(best_score), "open_loop": score(open_loop),
             "open_loop_rollout_lengths": ks.tolist(), "schedules": paper,
             "best_schedule": best, "gap": score(best_score) - paper[best]}
+
+
+# ---------------------------------------------------------------------------------------
+# The exact one-step answers: what forking a testbed run at a decision would measure
+# (the headroom study's estimands, `experiments.headroom.analysis`).
+
+
+def _gain_moments(gains: np.ndarray, step: np.ndarray, upto: int) -> tuple:
+    """Moments of ``P = sum_{t < upto} gains[t, q_t]`` jointly with ``q_upto`` along the
+    quality chain (uniform start, ``step`` between decisions): ``(m0, m1, m2)`` with
+    ``m_n[q] = E[P^n; q_upto = q]``."""
+    q = gains.shape[1]
+    m0, m1, m2 = np.full(q, 1.0 / q), np.zeros(q), np.zeros(q)
+    for t in range(upto):
+        g = gains[t]
+        m0, m1, m2 = m0, m1 + g * m0, m2 + 2 * g * m1 + g * g * m0
+        if t + 1 < gains.shape[0]:
+            m0, m1, m2 = m0 @ step, m1 @ step, m2 @ step
+    return m0, m1, m2
+
+
+def one_step_answers(config: TestbedConfig, params: TestbedParams, rollout_lengths,
+                     decision: int, choices) -> dict:
+    """The exact answers of forking every run at ``decision`` (0-based) into each K of
+    ``choices`` for that one planning, the rest of the run under the schedule
+    ``rollout_lengths [D]`` (whose K at ``decision`` must be among ``choices``).
+
+    A fork keeps the run's state (skill, quality) and draws everything after it anew, so
+    a K's per-run effect against the schedule's own is exactly the difference of the two
+    planning gains at the run's quality. Returned: ``mean_effects [K]`` (over the
+    quality's distribution at the decision), ``oracle_gain`` (the best K of ``choices``
+    per quality), ``per_k_sd [K]`` (the SD over runs of each per-run effect: the
+    heterogeneity) and ``heterogeneity_sd`` (pooled: the root mean of their variances
+    over the K other than the schedule's), and ``state_share``: the share of the final
+    score's variance that the state at the decision fixes, ``Var(E[Y | state]) /
+    Var(Y)``, with the between and total variances averaged over ``choices`` (as the
+    estimator pools them).
+    """
+    ks = np.clip(np.asarray(rollout_lengths, np.int64), 0, config.max_rollout_length)
+    choices = [int(k) for k in choices]
+    d = config.num_phases
+    if ks.shape != (d,):
+        raise ValueError(f"rollout_lengths must have {d} entries, got {ks.shape}")
+    if not 0 <= decision < d:
+        raise ValueError(f"decision {decision} outside [0, {d})")
+    own = int(ks[decision])
+    if own not in choices:
+        raise ValueError(f"choices {choices} lack the schedule's K {own} at decision {decision}")
+    table = gain_table(config, params)  # [D, K + 1, Q]
+    step = quality_transition(config, params)
+    pi = quality_distribution(config, params)[decision]
+    effects = np.stack([table[decision, k] - table[decision, own] for k in choices])  # [K, Q]
+    mean = effects @ pi
+    variances = (effects ** 2) @ pi - mean ** 2
+    others = [i for i, k in enumerate(choices) if k != own]
+    learning, outcome = float(params.learning_noise), float(params.outcome_noise)
+    between, total = [], []
+    for k in choices:
+        path = ks.copy()
+        path[decision] = k
+        gains = table[np.arange(d), path]  # [D, Q]
+        # h(q): the expected gains from the decision on, given the quality there.
+        h = np.zeros(gains.shape[1])
+        for t in reversed(range(decision, d)):
+            h = gains[t] + (step @ h if t + 1 < d else 0.0)
+        m0, m1, m2 = _gain_moments(gains, step, decision)
+        first, second = np.sum(m1 + h * m0), np.sum(m2 + 2 * h * m1 + h * h * m0)
+        # The skill's learning noise so far is part of the state; the rest is not.
+        between.append(second - first ** 2 + decision * learning ** 2)
+        m0, m1, m2 = _gain_moments(gains, step, d)
+        total.append(np.sum(m2) - np.sum(m1) ** 2 + d * learning ** 2 + outcome ** 2)
+    return {"mean_effects": mean.tolist(),
+            "oracle_gain": float(np.max(effects, axis=0) @ pi),
+            "per_k_sd": np.sqrt(np.maximum(variances, 0.0)).tolist(),
+            "heterogeneity_sd": float(np.sqrt(np.mean(variances[others]))),
+            "state_share": float(np.mean(between) / np.mean(total))}

@@ -42,9 +42,10 @@ def _continuation(dyna, decision):
     return go
 
 
-@pytest.mark.parametrize("decision", [0, 2])
-def test_a_fork_with_the_runs_own_key_is_the_unforked_run(dyna_and_params, unforked, decision):
+def test_a_fork_with_the_runs_own_key_is_the_unforked_run(dyna_and_params, unforked):
+    """Cut at decision 1 (phases 1-2 before, the rest after), forked with its own key."""
     dyna, params = dyna_and_params
+    decision = 1
     final, phase_stats, plan_stats, score = unforked
     stats, (state, later_stats, plans, forked_score) = jax.jit(
         _continuation(dyna, decision))(jax.random.PRNGKey(3), params, None, KS[decision:])

@@ -189,50 +189,72 @@ def oracle_gain(scores, own, cross_fit: bool = True) -> dict:
     return _mean_ci(oracle_per_run(scores, own, cross_fit))
 
 
-def _standardise(train, test):
-    mean, sd = train.mean(axis=0), train.std(axis=0)
-    keep = sd > 1e-9 * (1.0 + np.abs(mean))  # a feature constant over runs carries nothing
-    return (train[:, keep] - mean[keep]) / sd[keep], (test[:, keep] - mean[keep]) / sd[keep]
+def _design_matrix(features, weights):
+    """``[N, 1 + F']``: an intercept, then the features standardised with the runs'
+    weighted mean and SD (a feature constant over the runs carries nothing and is
+    dropped). Only features enter: no outcome leaks into the scaling."""
+    w = weights / weights.sum()
+    mean = w @ features
+    sd = np.sqrt(w @ (features - mean) ** 2)
+    keep = sd > 1e-9 * (1.0 + np.abs(mean))
+    scaled = (features[:, keep] - mean[keep]) / sd[keep]
+    return np.concatenate([np.ones((features.shape[0], 1)), scaled], axis=1)
 
 
-def _ridge_predict(x_train, y_train, x_test, ridge: float):
-    """Predictions ``[m, K]`` of a ridge fit (unpenalised intercept) of each column of
-    ``y_train [n, K]`` on ``x_train [n, F]``."""
-    x_train, x_test = _standardise(x_train, x_test)
-    y_mean = y_train.mean(axis=0)
-    if x_train.shape[1] == 0:
-        return np.broadcast_to(y_mean, (x_test.shape[0], y_train.shape[1]))
-    gram = x_train.T @ x_train + ridge * np.eye(x_train.shape[1])
-    beta = np.linalg.solve(gram, x_train.T @ (y_train - y_mean))
-    return y_mean + x_test @ beta
+def leave_one_out_predictions(effects, features, weights=None, ridge: float = RIDGE):
+    """``[N, K]``: each run's predicted per-run effects from a ridge regression (each K's
+    column on the standardised features, intercept unpenalised) fitted on every other
+    run, weighted by ``weights`` (bootstrap multiplicities: all copies of a run are left
+    out together). Closed form: with ``H = X (X'WX + P)^-1 X'``, the prediction without
+    run i is ``y_i - (y_i - yhat_i) / (1 - w_i H_ii)`` (Sherman-Morrison)."""
+    effects = np.asarray(effects, np.float64)
+    n = effects.shape[0]
+    weights = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    x = _design_matrix(np.asarray(features, np.float64).reshape(n, -1), weights)
+    penalty = ridge * np.eye(x.shape[1])
+    penalty[0, 0] = 0.0
+    inverse = np.linalg.inv(x.T @ (weights[:, None] * x) + penalty)
+    fitted = x @ (inverse @ (x.T @ (weights[:, None] * effects)))
+    leverage = np.einsum("nf,fg,ng->n", x, inverse, x) * weights
+    return effects - (effects - fitted) / np.maximum(1.0 - leverage, 1e-12)[:, None]
+
+
+def _feature_values(effects, features, own, weights=None, ridge: float = RIDGE):
+    """(per-run effect of the K the held-out regression picks [N], the picks [N])."""
+    predicted = leave_one_out_predictions(effects, features, weights, ridge)
+    predicted[:, own] = 0.0  # own's effect is 0 by definition
+    chosen = np.argmax(predicted, axis=1)
+    return effects[np.arange(effects.shape[0]), chosen], chosen
 
 
 def feature_choices(scores, own, features, ridge: float = RIDGE) -> np.ndarray:
     """``[N]`` the K index each run gets from a regression fitted on the other runs: the
     K whose predicted effect is largest (own's effect is 0 by definition)."""
-    scores = _check(scores, own)
     effects, _ = per_run_effects(scores, own)
-    n = scores.shape[0]
-    features = np.asarray(features, np.float64).reshape(n, -1)
-    chosen = np.empty(n, np.int64)
-    for i in range(n):
-        rest = np.arange(n) != i
-        predicted = _ridge_predict(features[rest], effects[rest], features[i:i + 1], ridge)[0]
-        predicted = np.array(predicted)
-        predicted[own] = 0.0
-        chosen[i] = int(np.argmax(predicted))
-    return chosen
+    return _feature_values(effects, features, own, ridge=ridge)[1]
 
 
 def feature_gain(scores, own, features, ridge: float = RIDGE) -> dict:
     """e. The feature controller's one-step gain (`feature_choices`, scored on each
-    held-out run's replicates): mean, SE and CI over runs, and how often each K was
-    chosen."""
+    held-out run's replicates): mean, SE and CI, and how often each K was chosen. The
+    bootstrap reruns the whole procedure in every resample (the regressions refitted,
+    each run's copies left out together), so the CI carries the choices' dependence on
+    the sample: every run's choice is driven by the same other runs."""
+    scores = _check(scores, own)
     effects, _ = per_run_effects(scores, own)
-    chosen = feature_choices(scores, own, features, ridge)
-    out = _mean_ci(effects[np.arange(effects.shape[0]), chosen])
-    out["chosen"] = np.bincount(chosen, minlength=effects.shape[1]).tolist()
-    return out
+    n = effects.shape[0]
+    features = np.asarray(features, np.float64).reshape(n, -1)
+    values, chosen = _feature_values(effects, features, own, ridge=ridge)
+    boot = []
+    for idx in _resamples(n):
+        counts = np.bincount(idx, minlength=n).astype(np.float64)
+        present = counts > 0
+        v, _ = _feature_values(effects[present], features[present], own, counts[present],
+                               ridge)
+        boot.append(counts[present] @ v / n)
+    return {"mean": float(values.mean()), "se": float(np.std(boot, ddof=1)),
+            "ci95": _interval(boot),
+            "chosen": np.bincount(chosen, minlength=effects.shape[1]).tolist()}
 
 
 def analyse(scores, own, feature_sets: dict) -> dict:

@@ -1,0 +1,246 @@
+"""The headroom study: its estimators against the testbed's exact answers (they cover
+them; an oracle without cross-fitting does not), the power rule's closed form, and the
+CLI end to end at smoke scale on a gymnax env (exact resume after SIGKILL, status,
+refusals, the design from a pilot)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments.headroom import analysis
+from experiments.headroom import known_answer
+from rlmeta import schedules
+from rlmeta.testbed import TestbedConfig, TestbedParams, one_step_answers
+from helpers import REPO
+
+CONFIG = TestbedConfig()  # Acrobot's shape: 12 decisions
+SCHEDULE = np.asarray(schedules.rollout_lengths("INC-DEC", 12, 32))
+DECISION = 4  # 0-based: the schedule's K there is 23
+CHOICES = (0, 8, 23, 32)
+OWN = CHOICES.index(int(SCHEDULE[DECISION]))
+
+
+def _covers(interval, value, slack=0.0):
+    lo, hi = interval
+    return lo - slack <= value <= hi + slack
+
+
+def test_the_estimates_cover_the_testbeds_exact_answers():
+    """Over 8 independent samples (128 runs x 4 replicates, independent keys, the
+    testbed's default noise: a replicate SD of ~40, as on Acrobot), each 95% CI of the
+    mean effects, the state's share and the heterogeneity covers the exact value in most
+    samples (a broken estimator misses in all), the cross-fitted oracle never exceeds
+    the exact oracle by more than its CI (it is a lower bound), and with the features
+    revealing the model's quality the feature gain's CI reaches the exact oracle gain."""
+    params = TestbedParams()
+    exact = one_step_answers(CONFIG, params, SCHEDULE, DECISION, CHOICES)
+    others = [j for j in range(len(CHOICES)) if j != OWN]
+    covered = {"mean": 0, "share": 0, "heterogeneity": 0, "feature": 0}
+    for seed in range(8):
+        scores, feats = known_answer.testbed_forks(
+        CONFIG, params, SCHEDULE, DECISION, CHOICES, runs=128,
+                                      replicates=4, common_random_numbers=False, seed=seed)
+        est = analysis.analyse(scores, OWN, {"paper": feats})
+        covered["mean"] += all(_covers(est["mean_effects"][j]["ci95"],
+                                       exact["mean_effects"][j]) for j in others)
+        covered["share"] += _covers(est["state_share"]["ci95"], exact["state_share"])
+        covered["heterogeneity"] += _covers(est["heterogeneity"]["ci95"],
+                                            exact["heterogeneity_sd"])
+        covered["feature"] += _covers(est["feature_gain"]["paper"]["ci95"],
+                                      exact["oracle_gain"])
+        assert est["oracle_gain"]["ci95"][0] <= exact["oracle_gain"]
+        assert est["mean_effects"][OWN]["mean"] == 0.0
+    # 95% CIs: all three K's together cover in ~86% of samples, one estimand in ~95%.
+    assert covered["mean"] >= 5, covered
+    for name in ("share", "heterogeneity", "feature"):
+        assert covered[name] >= 6, covered
+
+
+def test_with_little_noise_the_cross_fitted_oracle_finds_the_exact_gain():
+    params = TestbedParams(learning_noise=2.0, outcome_noise=4.0, j_noise=2.0)
+    exact = one_step_answers(CONFIG, params, SCHEDULE, DECISION, CHOICES)
+    scores, feats = known_answer.testbed_forks(
+        CONFIG, params, SCHEDULE, DECISION, CHOICES, runs=256,
+                                  replicates=4, common_random_numbers=True, seed=1)
+    est = analysis.analyse(scores, OWN, {"paper": feats})
+    assert exact["oracle_gain"] > 10.0  # the quality decides the best K: a real gain
+    assert _covers(est["oracle_gain"]["ci95"], exact["oracle_gain"])
+    assert _covers(est["state_share"]["ci95"], exact["state_share"])
+    for j in range(len(CHOICES)):
+        assert _covers(est["mean_effects"][j]["ci95"], exact["mean_effects"][j], slack=1e-6)
+
+
+def test_on_a_null_process_the_cross_fitted_gains_cover_zero_and_in_sample_does_not():
+    """With no planning gain at all (curvature 0) every K is the same: the exact oracle
+    gain and heterogeneity are 0. The cross-fitted oracle and feature gains cover 0;
+    the in-sample oracle (cross-fitting dropped) is biased up, its CI far above 0: the
+    test the estimator must pass, and what a broken one fails."""
+    params = TestbedParams(curvature=0.0)
+    exact = one_step_answers(CONFIG, params, SCHEDULE, DECISION, CHOICES)
+    assert exact["oracle_gain"] == 0.0 and exact["heterogeneity_sd"] == 0.0
+    scores, feats = known_answer.testbed_forks(
+        CONFIG, params, SCHEDULE, DECISION, CHOICES, runs=128,
+                                  replicates=4, common_random_numbers=False, seed=3)
+    est = analysis.analyse(scores, OWN, {"paper": feats, "none": np.zeros((128, 0))})
+    assert _covers(est["oracle_gain"]["ci95"], 0.0)
+    assert _covers(est["feature_gain"]["paper"]["ci95"], 0.0)
+    assert _covers(est["feature_gain"]["none"]["ci95"], 0.0)
+    assert est["oracle_gain_in_sample"]["ci95"][0] > 10.0
+    assert est["heterogeneity"]["ci95"][0] == 0.0
+    assert est["heterogeneity"]["p"] > 0.01
+
+
+def test_the_exact_state_share_matches_a_large_sample():
+    params = TestbedParams()
+    exact = one_step_answers(CONFIG, params, SCHEDULE, DECISION, CHOICES)
+    scores, _ = known_answer.testbed_forks(
+        CONFIG, params, SCHEDULE, DECISION, CHOICES, runs=2048,
+                              replicates=2, common_random_numbers=False, seed=11)
+    between, within = analysis._variance_components(scores)
+    assert abs(between / (between + within) - exact["state_share"]) < 0.03
+
+
+def test_the_leave_one_out_ridge_is_the_refit_without_the_run():
+    """The closed form (Sherman-Morrison) equals refitting without each run, also with
+    bootstrap weights (all copies of a run left out together)."""
+    rng = np.random.default_rng(0)
+    effects, features = rng.normal(size=(12, 3)), rng.normal(size=(12, 4))
+    effects[:, 1] = 0.0  # the own K's column
+    weights = rng.integers(1, 4, size=12).astype(float)
+    x = analysis._design_matrix(features, weights)
+    penalty = analysis.RIDGE * np.eye(x.shape[1])
+    penalty[0, 0] = 0.0
+    got = analysis.leave_one_out_predictions(effects, features, weights)
+    for i in range(12):
+        w = weights.copy()
+        w[i] = 0.0
+        beta = np.linalg.solve(x.T @ (w[:, None] * x) + penalty, x.T @ (w[:, None] * effects))
+        np.testing.assert_allclose(got[i], x[i] @ beta, rtol=1e-9, atol=1e-9)
+
+
+def test_the_estimators_refuse_bad_shapes():
+    with pytest.raises(ValueError, match=r"\[runs, K, replicates\]"):
+        analysis.mean_effects(np.zeros((4, 3)), 0)
+    with pytest.raises(ValueError, match="even number of replicates"):
+        analysis.oracle_gain(np.random.default_rng(0).normal(size=(4, 3, 3)), 0)
+    with pytest.raises(ValueError, match="outside"):
+        analysis.mean_effects(np.zeros((4, 3, 2)), 3)
+
+
+def test_the_power_rule_in_closed_form():
+    # SE = 10 / 2.8016 = 3.569; (0 + 57^2 / 4) / 3.569^2 = 63.8 -> 64 runs
+    assert analysis.required_runs(57.0 ** 2, 0.0, 4, 10.0) == 64
+    assert analysis.required_runs(57.0 ** 2, 0.0, 4, 10.0, multiple=24) == 72
+    # heterogeneity does not shrink with replicates
+    assert analysis.required_runs(0.0, 20.0 ** 2, 100, 10.0) == 32
+    small = analysis.detectable_heterogeneity(1600.0, 64, 4, 4)
+    assert small < analysis.detectable_heterogeneity(1600.0, 32, 4, 4)
+    assert 0 < small < 40
+
+
+# ---- the CLI at smoke scale ------------------------------------------------------------
+
+ARGS = ["--env", "gymnax:CartPole-v1", "--preset", "smoke", "--schedule", "K=16",
+        "--runs", "2", "--replicates", "2", "--batch-size", "4", "--decisions", "1", "3",
+        "--no-progress"]
+
+
+def _headroom(args, env, **kw):
+    return subprocess.run([sys.executable, "-m", "experiments.headroom", *args], cwd=REPO,
+                          env=env, capture_output=True, text=True, **kw)
+
+
+def _scores(out):
+    from experiments import checkpoint
+
+    saved = checkpoint.load(os.path.join(out, "checkpoint.msgpack"), readonly=True)
+    return {k: np.asarray(v) for k, v in dict(saved["scores"]).items()}
+
+
+@pytest.fixture(scope="module")
+def finished(run_env, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("headroom") / "cartpole")
+    done = _headroom([*ARGS, "--out", out], run_env, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return out, done
+
+
+def test_the_cli_runs_a_gymnax_env_end_to_end(finished):
+    out, done = finished
+    text = open(os.path.join(out, "headroom.md")).read()
+    assert "## Decision 1" in text and "## Decision 3" in text and "**Headline.**" in text
+    reported = json.load(open(os.path.join(out, "headroom.json")))
+    assert set(reported["decisions"]) == {"1", "3"}
+    assert reported["design"]["rollout_lengths"] == [[0, 8, 16, 32], [0, 8, 16, 32]]
+    for rows in reported["decisions"].values():
+        assert len(rows["mean_effects"]) == 4 and "oracle_gain" in rows
+    scores = _scores(out)
+    assert all(v.shape == (16,) and np.all(np.isfinite(v)) for v in scores.values())
+    assert done.stdout.count("batch") == 8  # 2 decisions x 16 forks / 4 per batch
+
+
+def test_resume_after_sigkill_is_exact_and_a_finished_study_is_not_redone(
+        finished, run_env, tmp_path):
+    out, _ = finished
+    again = str(tmp_path / "killed")
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.headroom", *ARGS,
+                             "--out", again], cwd=REPO, env=run_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    for line in proc.stdout:
+        if "decision 1 batch 2/4" in line:  # a batch line: its checkpoint is written
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=600)
+    assert sorted(map(str, _scores(again))) == ["1"]
+    resumed = _headroom([*ARGS, "--out", again], run_env, timeout=900)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "decision 1 batch 1/4" not in resumed.stdout  # resumed, not redone
+    for decision, values in _scores(out).items():
+        assert values.tobytes() == _scores(again)[decision].tobytes()
+    rerun = _headroom([*ARGS, "--out", again, "--stage", "all"], run_env, timeout=600)
+    assert rerun.returncode == 0 and "batch" not in rerun.stdout
+    status = _headroom([*ARGS, "--out", again, "--stage", "status"], run_env, timeout=120)
+    assert status.returncode == 0 and "16/16 forks" in status.stdout
+
+
+def test_the_cli_refuses_bad_input_in_one_line(run_env, tmp_path, finished):
+    out, _ = finished
+    cases = [
+        (["--replicates", "3"], "replicates must be even"),
+        (["--decisions", "4"], "outside [1, 3]"),
+        (["--rollout-lengths", "0", "8"], "lack the schedule's own K"),
+        (["--schedule", "K=7"], "unknown schedule"),
+    ]
+    for extra, message in cases:
+        got = _headroom([*ARGS, *extra, "--out", str(tmp_path / "x"), "--stage", "prepare"],
+                        run_env, timeout=120)
+        assert got.returncode == 2 and message in got.stderr, (extra, got.stderr)
+        assert len(got.stderr.strip().splitlines()) == 1, got.stderr
+    no_schedule = [a for a in ARGS if a not in ("--schedule", "K=16")]
+    got = _headroom([*no_schedule, "--out", str(tmp_path / "y")], run_env, timeout=120)
+    assert got.returncode == 2 and "--schedule is required" in got.stderr
+    other = _headroom([*ARGS, "--runs", "4", "--out", out, "--stage", "prepare"], run_env,
+                      timeout=120)
+    assert other.returncode == 2 and "holds another headroom study" in other.stderr
+
+
+def test_the_design_from_a_pilot_is_recorded_before_any_fork(finished, run_env, tmp_path):
+    pilot, _ = finished
+    main = str(tmp_path / "main")
+    got = _headroom([*ARGS, "--pilot", pilot, "--out", main, "--stage", "prepare",
+                     "--effect", "50"], run_env, timeout=120)
+    assert got.returncode == 0, got.stderr
+    record = json.load(open(os.path.join(main, "config.json")))
+    power = record["power"]
+    assert power["rule"] and power["analysis"] and power["pilot"] == pilot
+    assert record["design"]["runs"] == power["runs"] >= 32
+    assert record["design"]["replicates"] == 4
+    assert power["predicted_se"] <= power["target_se"] + 1e-9
+    assert not os.path.exists(os.path.join(main, "checkpoint.msgpack"))
