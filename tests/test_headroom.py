@@ -210,25 +210,26 @@ def test_resume_after_sigkill_is_exact_and_a_finished_study_is_not_redone(
     assert status.returncode == 0 and "16/16 forks" in status.stdout
 
 
-def test_the_cli_refuses_bad_input_in_one_line(run_env, tmp_path, finished):
+def test_the_cli_refuses_bad_input_in_one_line(tmp_path, finished, capsys):
+    """In-process (`main`): each refusal is exit 2 with one line naming the problem,
+    before anything is computed."""
+    from experiments.headroom.__main__ import main
+
     out, _ = finished
     cases = [
         (["--replicates", "3"], "replicates must be even"),
         (["--decisions", "4"], "outside [1, 3]"),
         (["--rollout-lengths", "0", "8"], "lack the schedule's own K"),
         (["--schedule", "K=7"], "unknown schedule"),
+        (["--runs", "4", "--out", out], "holds another headroom study"),
     ]
     for extra, message in cases:
-        got = _headroom([*ARGS, *extra, "--out", str(tmp_path / "x"), "--stage", "prepare"],
-                        run_env, timeout=120)
-        assert got.returncode == 2 and message in got.stderr, (extra, got.stderr)
-        assert len(got.stderr.strip().splitlines()) == 1, got.stderr
+        assert main([*ARGS, "--out", str(tmp_path / "x"), "--stage", "prepare", *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, (extra, err)
     no_schedule = [a for a in ARGS if a not in ("--schedule", "K=16")]
-    got = _headroom([*no_schedule, "--out", str(tmp_path / "y")], run_env, timeout=120)
-    assert got.returncode == 2 and "--schedule is required" in got.stderr
-    other = _headroom([*ARGS, "--runs", "4", "--out", out, "--stage", "prepare"], run_env,
-                      timeout=120)
-    assert other.returncode == 2 and "holds another headroom study" in other.stderr
+    assert main([*no_schedule, "--out", str(tmp_path / "y")]) == 2
+    assert "--schedule is required" in capsys.readouterr().err
 
 
 def test_the_design_from_a_pilot_is_recorded_before_any_fork(finished, run_env, tmp_path):
