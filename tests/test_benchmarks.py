@@ -9,6 +9,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from benchmarks import fidelity_overhead, harness, step_cost
 from rlmeta import dyna as dyna_module
@@ -98,3 +99,115 @@ def test_scripts_patch_no_path_and_import_only_the_harness():
         imported = set(re.findall(r"^\s*(?:from|import) benchmarks(?:\.| import )(\w+)", text,
                                   re.MULTILINE))
         assert imported <= {"harness"}, (path.name, imported)
+
+
+# ---------------------------------------------------------------------------------------
+# benchmarks.readme_table: the README's table from the benchmarks' reports
+
+
+def _report(name: str, args: dict, commit: str = "0123456789abcdef", **fields) -> dict:
+    """A report shaped as `harness.write` writes it."""
+    return {"benchmark": name, "timestamp": "2026-12-20T10:00:00+00:00", "args": args,
+            "environment": {"platform": "cpu", "device_count": 2, "cpu_count": 2,
+                            "versions": {"jax": "0.10.2"}, "rlmeta_path": "/x/rlmeta",
+                            "rlmeta_commit": commit, "rlmeta_dirty": False},
+            "peak_rss_mb": 100.0, **fields}
+
+
+def _canned_reports(directory: Path) -> None:
+    """The five reports of the README's table, with the fields each script writes."""
+    calls = [{"decision": i + 1, "seconds": 30.0, "buffer_size": 10000 * (i + 1),
+              "real_steps_per_sec": rate, "mean_model_epochs": 3.0}
+             for i, rate in enumerate([30000.0, 24321.0] + [15000.0] * 12 + [11563.8])]
+    inner = [{"env": env, "batch_size": b, "k": k, "warmup_phases": 1, "phases_timed": 1,
+              "env_steps_per_sec": rate}
+             for env, rates in (("mountaincar", (32346.3, 21697.5)),
+                                ("acrobot", (21617.6, 14906.7)))
+             for b in (32, 64) for k, rate in zip((0, 16), rates if b == 64 else (1, 1))]
+    step = [{"lanes": b, "dqn_update": {"us_per_run": d}, "model_step": {"us_per_run": m}}
+            for b, d, m in ((1, 28.8, 88.4), (4, 21.1, 64.8), (8, 20.2, 60.6),
+                            (16, 25.1, 55.4), (32, 31.4, 54.4))]
+    ratios = [{"env": env, "batch_size": b, "ours_over_gymnax": x}
+              for env, xs in (("mountaincar", (0.886, 0.9924, 1.0035)),
+                              ("acrobot", (1.0885, 1.1077, 1.1385)))
+              for b, x in zip((1, 64, 1024), xs)]
+    reports = {
+        "whole_run": _report("whole_run", {"env": "mountaincar", "batch": 64, "k": 16,
+                                           "phases": None, "seed": 0, "devices": None},
+                             api="phase+plan", devices=2, compile_s=25.0, total_s=656.49,
+                             real_env_steps_per_sec=14623.3, calls=calls),
+        "inner_loop": _report("inner_loop", {"envs": ["mountaincar", "acrobot"],
+                                             "batch_sizes": [32, 64], "k": [0, 16],
+                                             "phases": 1, "quick": False},
+                              total_s=591.0, results=inner, breakdown=[]),
+        "peer_dqn": _report("peer_dqn", {"python": "/p/python", "seeds": 32, "processes": 2},
+                            aggregate_env_steps_per_sec=48797.5,
+                            per_process_env_steps_per_sec=[24475.4, 24322.2], processes=[]),
+        "step_cost": _report("step_cost", {"repeats": 5, "lanes": [1, 4, 8, 16, 32],
+                                           "steps": 1000, "profile": False}, results=step),
+        "env_throughput": _report("env_throughput", {"batch_sizes": [1, 64, 1024],
+                                                     "repeats": 5}, total_s=118.0,
+                                  results=[], ratios=ratios),
+    }
+    for name, report in reports.items():
+        (directory / f"{name}.json").write_text(json.dumps(report))
+
+
+README_ROWS = """\
+| benchmark (`python -m benchmarks.X`) | figure |
+|---|---|
+| `whole_run`: a whole paper MountainCar run (15 phases, K = 16, B = 64, both cores) | 656 s, 14.6k real env steps/s |
+| its phase 2 (D = 10-20k) / its last phase (D = 140-150k) | 24.3k / 11.6k real env steps/s |
+| `inner_loop`: phase 2, MountainCar, B = 64, K = 0 / K = 16 | 32.3k / 21.7k real env steps/s |
+| `inner_loop`: phase 2, Acrobot, B = 64, K = 0 / K = 16 | 21.6k / 14.9k real env steps/s |
+| `peer_dqn`: PureJaxRL's DQN, paper network, one 32-seed process per core (DQN only: no model, no evaluation) | 48.8k env steps/s |
+| `step_cost`: one DQN update / one model Adam step per run, B = 8-32 | 20-31 / 54-61 us |
+| `env_throughput`: ours / gymnax, B = 1 / 64 / 1024 | MountainCar 0.89 / 0.99 / 1.00, Acrobot 1.09 / 1.11 / 1.14 |"""
+
+
+def test_readme_table_formats_the_reports_as_the_readme(tmp_path, capsys):
+    from benchmarks import readme_table
+
+    _canned_reports(tmp_path)
+    text = readme_table.main(["--from", str(tmp_path)])
+    assert capsys.readouterr().out.strip() == text
+    table, _, footer = text.partition("\n\n")
+    assert table == README_ROWS
+    assert footer.startswith("All at commit 0123456 (clean tree: rlmeta/), 2026-12-20 (UTC)")
+    assert "CPU: " in footer and "QUICK" not in text
+
+    # With the manifest a run writes: its CPU, commit state, and rows not measured.
+    (tmp_path / "peer_dqn.json").unlink()
+    (tmp_path / readme_table.MANIFEST).write_text(json.dumps({
+        "quick": True, "git": {"commit": "0123456789abcdef", "dirty": True,
+                               "scope": "rlmeta/, benchmarks/"},
+        "cpu": {"model": "Test CPU 9000", "avx512": True, "cpus": 2},
+        "not_measured": {"peer_dqn": "no peer venv"}}))
+    text = readme_table.main(["--from", str(tmp_path)])
+    lines = text.splitlines()
+    assert lines[0].startswith("QUICK RUN") and lines[-1].startswith("QUICK RUN")
+    assert ("| `peer_dqn`: PureJaxRL's DQN, paper network, one 32-seed process per core "
+            "(DQN only: no model, no evaluation) | not measured: no peer venv |") in lines
+    assert [x for x in lines if x.startswith("| `step_cost`")] == README_ROWS.splitlines()[-2:-1]
+    (footer,) = [x for x in lines if x.startswith("All at")]
+    assert footer.startswith("All at commit 0123456 + uncommitted changes (dirty tree: "
+                             "rlmeta/, benchmarks/), 2026-12-20 (UTC)")
+    assert "CPU: Test CPU 9000 (AVX-512), 2 CPUs; jax 0.10.2." in footer
+
+
+def test_readme_table_missing_report_is_a_one_line_error(tmp_path):
+    from benchmarks import readme_table
+
+    _canned_reports(tmp_path)
+    (tmp_path / "step_cost.json").unlink()
+    with pytest.raises(SystemExit) as exc:
+        readme_table.main(["--from", str(tmp_path)])
+    message = str(exc.value.code)
+    assert message.startswith("readme_table: no step_cost report: ") and "\n" not in message
+    assert str(tmp_path / "step_cost.json") in message
+    # A report of another benchmark in its place: one line too.
+    (tmp_path / "step_cost.json").write_text((tmp_path / "peer_dqn.json").read_text())
+    with pytest.raises(SystemExit) as exc:
+        readme_table.main(["--from", str(tmp_path)])
+    assert "is a 'peer_dqn' report, not step_cost" in str(exc.value.code)
+    assert "\n" not in str(exc.value.code)
