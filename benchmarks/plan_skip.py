@@ -45,8 +45,8 @@ def all_zero_shares(out: str, devices: int) -> dict:
     import json
     import os
 
-    from experiments import checkpoint
-    from experiments.study import EVAL_CKPT, TRAIN_CKPT
+    from experiments.study import checkpoint
+    from experiments.study.stages import EVAL_CKPT, TRAIN_CKPT
 
     with open(os.path.join(out, "config.json")) as f:
         study = json.load(f)["study"]

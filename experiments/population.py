@@ -94,7 +94,7 @@ def member_dirs(env: str, runs: str = RUNS) -> list[str]:
 
 def member_rows(env: str) -> dict[int, str]:
     """``{seed: probe row}`` of every member (a population member's row names its seed)."""
-    from experiments.study import member_name
+    from experiments.study.stages import member_name
 
     rows = {}
     for directory, seeds in MEMBERS.items():
@@ -122,7 +122,7 @@ def train_command(env: str, runs: str = RUNS) -> list[str]:
 def probe_commands(env: str, runs: str = RUNS) -> list[list[str]]:
     """The three probes (P, V, T) of every member and their ensemble."""
     from experiments.screen import paper_study, train_probe_dir, validation_probe_dir
-    from experiments.study import EVAL_SEED_OFFSET
+    from experiments.study.stages import EVAL_SEED_OFFSET
 
     members = member_dirs(env, runs)
     common = [sys.executable, "-m", "tools.meta_probe", *members,
@@ -141,8 +141,8 @@ def probe_commands(env: str, runs: str = RUNS) -> list[list[str]]:
 def prepare(env: str, runs: str = RUNS) -> dict:
     """Record the population study in ``<runs>/population-<env>/config.json`` (the rule,
     the members, the probes, the best schedule) if new; the record."""
-    from experiments import checkpoint
-    from experiments.resume import git_commit, utc_now
+    from experiments.study import checkpoint
+    from experiments.study.resume import git_commit, utc_now
 
     path = os.path.join(population_dir(env, runs), "config.json")
     if os.path.exists(path):
@@ -180,8 +180,8 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
     the verdict; None for what is not scored yet. Each member's and the ensemble's mean
     on P and V ride along (``home``: {"P", "V"}, None where not scored), as context:
     the rule judges on T alone."""
-    from experiments.report import (hierarchical_bootstrap, mean_se, member_effect,
-                                    members_t_interval, paired_difference)
+    from experiments.study.report import (hierarchical_bootstrap, mean_se, member_effect,
+                                          members_t_interval, paired_difference)
 
     rows, best = member_rows(env), BEST_SCHEDULE[env]
     baseline = test_scores.get(best)
@@ -240,7 +240,7 @@ def _scores(probe_dir: str) -> dict:
 def report(env: str, runs: str = RUNS) -> str:
     """``results.md`` / ``results.json`` in ``<runs>/population-<env>`` from the probes'
     reports; the markdown."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
     from experiments.screen import paper_study, train_probe_dir, validation_probe_dir
 
     record = prepare(env, runs)
@@ -333,8 +333,8 @@ def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
     the rows are POPULATION (hierarchical CI), SELECTED and ENSEMBLE as far as they are
     scored, and with ``members`` one row per member after them. ValueError if T has no
     member or no ``baseline`` row yet."""
-    from experiments.report import (hierarchical_bootstrap, mean_se, member_effect,
-                                    members_t_interval, paired_difference)
+    from experiments.study.report import (hierarchical_bootstrap, mean_se, member_effect,
+                                          members_t_interval, paired_difference)
     from experiments.screen import validation_probe_dir
 
     with open(os.path.join(directory, "config.json")) as f:
@@ -390,7 +390,7 @@ def status(env: str, runs: str = RUNS) -> str:
     """How far the population study is, read-only: each member's meta-training and
     each probe's member rows."""
     from experiments.screen import train_probe_dir, validation_probe_dir
-    from experiments.study import status as study_status
+    from experiments.study.stages import status as study_status
 
     lines = [f"{population_dir(env, runs)}: {env} population"]
     for directory in member_dirs(env, runs):
@@ -412,7 +412,7 @@ def status(env: str, runs: str = RUNS) -> str:
 
 def main(argv=None) -> int:
     """The CLI: record the rule, train the new members, run the three probes, report."""
-    from experiments.cli_parsing import orchestrator_main, run_command
+    from experiments.study.cli import orchestrator_main, run_command
 
     def stages(args):
         env, runs = args.env, args.runs_dir

@@ -48,7 +48,7 @@ import time
 
 import numpy as np
 
-from experiments import checkpoint
+from experiments.study import checkpoint
 
 # Seed roots no study uses (studies: 0 and 0 + 1_000_003; ablation: 2_000_029).
 PROBE_SEED = 3_000_017
@@ -103,7 +103,7 @@ def read_studies(directory: str) -> list[StudyMeta]:
     """The metareasoners of the study in ``directory`` (its config.json): one, named
     after the directory, or a population's S members, ``<directory name>/seed-<s>``.
     ValueError (one line) if it is not a study of ours with a meta-training checkpoint."""
-    from experiments.study import member_name
+    from experiments.study.stages import member_name
     from rlmeta.dyna import DynaConfig
     from rlmeta.meta import MetaConfig
 
@@ -209,7 +209,8 @@ def compute(args, studies: list[StudyMeta], out: str, ensemble: Ensemble | None 
     import jax
     from tqdm import tqdm
 
-    from experiments.records import append_batch, check_finite, dataclass_fields, randomised_params
+    from experiments.study.records import (append_batch, check_finite, dataclass_fields,
+                                           randomised_params)
     from rlmeta import schedules
     from rlmeta.dyna import make_dyna
     from rlmeta.envs import make, override, randomise
@@ -315,7 +316,7 @@ def reused_rows(args, probe_study: StudyMeta, directory: str) -> dict:
     programs on the same keys would compute the same runs
     (tests/test_cli.py::test_meta_probe_reproduces_the_study_and_resumes). ValueError
     naming what differs otherwise."""
-    from experiments.study import EVAL_CKPT, EVAL_SEED_OFFSET
+    from experiments.study.stages import EVAL_CKPT, EVAL_SEED_OFFSET
     from rlmeta.dyna import DynaConfig
     from rlmeta.envs import study_presets
 
@@ -350,7 +351,7 @@ def _record_path(out: str) -> str:
 def _note_row(out: str, row: str, study, reused_from: str | None = None) -> None:
     """Record in config.json the commit a row was computed at, and a META's study (its
     population member, an ensemble's members) or the study a row was reused from."""
-    from experiments.resume import git_commit, utc_now
+    from experiments.study.resume import git_commit, utc_now
 
     with open(_record_path(out)) as f:
         record = json.load(f)
@@ -380,8 +381,8 @@ def prepare(args, studies: list[StudyMeta], out: str,
             ensemble: Ensemble | None = None) -> None:
     """Check the studies (and an ensemble's members) agree and ``out`` holds this probe
     (or nothing); record it."""
-    from experiments.output import check_output_path
-    from experiments.resume import git_commit, utc_now
+    from experiments.study.output import check_output_path
+    from experiments.study.resume import git_commit, utc_now
 
     first = studies[0]
     for s in [*studies[1:], *(ensemble.members if ensemble else ())]:
@@ -421,7 +422,7 @@ def load_report(out: str) -> tuple[dict, dict] | None:
 
 def report(out: str) -> str:
     """probe.md and probe.json from the checkpoint (every finished row); the markdown."""
-    from experiments.report import mean_se, paired_difference
+    from experiments.study.report import mean_se, paired_difference
 
     with open(_record_path(out)) as f:
         record = json.load(f)
@@ -489,7 +490,7 @@ def report(out: str) -> str:
 def _populations(noted: dict, metas: list[str], scores: dict) -> dict:
     """``{name: hierarchical_bootstrap + members_sd}`` of every population study whose
     members all have rows here (config.json's row notes name each member's study)."""
-    from experiments.report import hierarchical_bootstrap
+    from experiments.study.report import hierarchical_bootstrap
 
     groups: dict = {}
     for r in metas:
@@ -559,8 +560,8 @@ def parse(argv):
 
 def main(argv=None) -> int:
     """The CLI: check the studies and the probe directory, compute, report."""
-    from experiments.cli_parsing import exit_status, run_stages
-    from experiments.lock import StudyLock
+    from experiments.study.cli import exit_status, run_stages
+    from experiments.study.lock import StudyLock
 
     args = parse(sys.argv[1:] if argv is None else argv)
     try:

@@ -37,12 +37,12 @@ from rlmeta.parallel import host_device_flag
 
 host_device_flag()
 
-from experiments.cli_parsing import (Rejected, cli, error_text, exit_status,  # noqa: E402
-                                     prescan, qualify, run_stages)
-from experiments.output import (check_comparison, output_dir, prepare_output,  # noqa: E402
-                                take_lock)
-from experiments.presets import preset_config  # noqa: E402
-from experiments.study_config import PRESETS, StudyConfig, validate  # noqa: E402
+from experiments.study.cli import (Rejected, cli, error_text, exit_status,  # noqa: E402
+                                   prescan, qualify, run_stages)
+from experiments.study.config import PRESETS, StudyConfig, validate  # noqa: E402
+from experiments.study.output import (check_comparison, output_dir,  # noqa: E402
+                                      prepare_output, take_lock)
+from experiments.study.presets import preset_config  # noqa: E402
 
 
 def parse(argv) -> StudyConfig:
@@ -81,16 +81,16 @@ def main(argv=None) -> int:
 
 def _status(config: StudyConfig) -> int:
     """``--stage status``: print the study's progress (no lock: it only reads)."""
-    from experiments.checkpoint import CheckpointError
+    from experiments.study.checkpoint import CheckpointError
 
     out = output_dir(config)
     if not os.path.exists(os.path.join(out, "config.json")):
         print(f"error: no study in {out} (no config.json)", file=sys.stderr)
         return 2
-    from experiments import study
+    from experiments.study import stages
 
     try:
-        text = study.status(out)
+        text = stages.status(out)
     except (CheckpointError, OSError, ValueError, KeyError, TypeError) as e:
         print(f"error: cannot read the study in {out}: {error_text(e)}", file=sys.stderr)
         return 3
@@ -101,7 +101,7 @@ def _status(config: StudyConfig) -> int:
 
 def _run(config: StudyConfig, locks: list) -> int:
     """`main` after parsing: the output directory (lock appended to ``locks``), stages."""
-    from experiments.checkpoint import CheckpointError
+    from experiments.study.checkpoint import CheckpointError
 
     if config.stage == "status":
         return _status(config)
@@ -129,15 +129,15 @@ def _run(config: StudyConfig, locks: list) -> int:
     if error:
         print(f"error: {error}", file=sys.stderr)
         return code
-    from experiments import study
+    from experiments.study.stages import evaluate, report, train
 
     def stages():
         if config.stage in ("all", "train") and "META" in config.approaches:
-            study.train(config, out)
+            train(config, out)
         if config.stage in ("all", "evaluate"):
-            study.evaluate(config, out)
+            evaluate(config, out)
         if config.stage in ("all", "report") and config.process_id == 0:
-            study.report(config, out)
+            report(config, out)
 
     # An untrusted checkpoint, a diverged run, no space left, ...: one line, exit 3.
     return run_stages(stages, bad_input=3)

@@ -48,7 +48,7 @@ import sys
 import numpy as np
 
 from experiments import probe
-from experiments.cli_parsing import run_command, shown
+from experiments.study.cli import run_command, shown
 from experiments.probe import RANDOM, SCHEDULES
 
 META_EPISODES = 500
@@ -151,8 +151,8 @@ def winner_commands(env: str, cell: str, helping: list[str] | None,
     then scored with the paper study's evaluation seeds (seed 0, its 100 runs in batches
     of 50: every default), so that the paper study's heuristic rows are the very runs
     this study would compute; ``--compare-to`` then pairs the new META with each of them
-    (`experiments.report.meta_against_before`). Run from a worktree pinned at one commit,
-    ``runs`` the main checkout's (docs/studies.md)."""
+    (`experiments.study.report.meta_against_before`). Run from a worktree pinned at one
+    commit, ``runs`` the main checkout's (docs/studies.md)."""
     study = [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
              *cell_options(cell, helping), "--out", winner_dir(env, cell, runs)]
     return [[*study, "--no-progress"],
@@ -162,8 +162,8 @@ def winner_commands(env: str, cell: str, helping: list[str] | None,
 def prepare(env: str, runs: str = RUNS) -> dict:
     """Record the screen in ``<runs>/screen-<env>/config.json`` (the rule, cells, seeds,
     validation envs) if new; the record."""
-    from experiments import checkpoint
-    from experiments.resume import git_commit, utc_now
+    from experiments.study import checkpoint
+    from experiments.study.resume import git_commit, utc_now
     from rlmeta.envs import make
     from rlmeta.envs.randomisation import ranges
 
@@ -203,7 +203,7 @@ def verdict(env: str, train_scores: dict, validation_scores: dict) -> dict:
     """Apply `RULE` to the probes' scores: per cell whether it learned, helps, carries
     over, with the paired differences; the combination's factors; the winner (or
     "none", or None while cells are missing)."""
-    from experiments.report import mean_se, paired_difference
+    from experiments.study.report import mean_se, paired_difference
 
     paper = paper_row(env)
     schedules = [s for s in SCHEDULES if s in validation_scores]
@@ -254,7 +254,7 @@ def combination_options(helping: list[str]) -> list[str]:
 
 def report(env: str, runs: str = RUNS) -> str:
     """screen.md / screen.json from the probes; the markdown."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     record = prepare(env, runs)
     result = current_verdict(env, runs)
@@ -297,10 +297,10 @@ def report(env: str, runs: str = RUNS) -> str:
 
 def status(env: str, runs: str = RUNS) -> str:
     """How far the screen is, read-only (safe while it runs; nothing is written): when it
-    started, each cell's meta-training (`experiments.study.status`), each probe's rows
-    finished, and the rule's verdict on the rows as they are."""
-    from experiments import checkpoint
-    from experiments.study import status as study_status
+    started, each cell's meta-training (`experiments.study.stages.status`), each probe's
+    rows finished, and the rule's verdict on the rows as they are."""
+    from experiments.study import checkpoint
+    from experiments.study.stages import status as study_status
 
     path = os.path.join(screen_dir(env, runs), "config.json")
     if not os.path.exists(path):
@@ -349,7 +349,7 @@ def status(env: str, runs: str = RUNS) -> str:
 def main(argv=None) -> int:
     """The CLI: record the screen, train and score the single-factor cells, then the
     combination if the rule asks for it, and report."""
-    from experiments.cli_parsing import orchestrator_main
+    from experiments.study.cli import orchestrator_main
 
     def stages(args):
         env, runs = args.env, args.runs_dir

@@ -290,7 +290,7 @@ def share_of_gap(scores, best: float, optimum: float) -> dict:
     """META's mean score as a share of the gap from the best schedule's to the optimum's
     (on the same runs), per meta-seed, with its mean and a 95% bootstrap CI over
     meta-seeds."""
-    from experiments.report import bootstrap_ci
+    from experiments.study.report import bootstrap_ci
 
     shares = (np.asarray(scores, np.float64) - best) / (optimum - best)
     low, high = bootstrap_ci(shares, lambda v, axis=-1: np.mean(v, axis=axis))
@@ -312,7 +312,7 @@ def _resumed(path: str, header: dict, fresh: dict, what: str) -> dict:
 def sweep(calibration: str, out: str, meta_seeds: int, budgets, multiples,
           eval_runs: int) -> dict:
     """The sweep over noise multiples (resumable: one entry per multiple in ``out``)."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     config, params = load_calibration(calibration)
     path = os.path.join(out, "sweep.json")
@@ -364,7 +364,7 @@ KNOB_BUDGETS = (500, 1000, 2000)
 
 def _mean_ci(values) -> dict:
     """Mean and 95% bootstrap CI over meta-seeds."""
-    from experiments.report import bootstrap_ci
+    from experiments.study.report import bootstrap_ci
 
     values = np.asarray(values, np.float64)
     return {"mean": float(values.mean()), "ci95": list(bootstrap_ci(
@@ -379,7 +379,7 @@ def knob_sweep(calibration: str, out: str, meta_seeds: int, knobs: dict, eval_ru
     ``reveal_noise`` the optimum, which reads the quality itself, is an upper bound) and
     META's share of the gap per budget (resumable: one entry per knob value in
     ``out``/knobs.json)."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     config, params = load_calibration(calibration)
     with open(calibration) as f:
@@ -452,7 +452,7 @@ def _meta_config(overrides: dict):
 def _cell_result(scores, reference: dict, budgets, paired_with=None) -> dict:
     """A cell's shares of the gap per budget, and, paired with ``paired_with`` (the
     paper cell's scores on the same seeds and runs), the differences of share."""
-    from experiments.report import bootstrap_ci
+    from experiments.study.report import bootstrap_ci
 
     best, optimum = reference["best_schedule"], reference["optimum"]
     shares = [share_of_gap(s, best, optimum) for s in scores]
@@ -473,7 +473,7 @@ def screen(calibration: str, out: str, meta_seeds: int, cells, eval_runs: int,
            seed: int = SCREEN_SEED, budgets=SCREEN_BUDGETS) -> dict:
     """The design screen (resumable: one entry per cell in ``out``/screen.json); the
     rule (`SCREEN_RULE`) is written into the record before any cell runs."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     config, params = load_calibration(calibration)
     path = os.path.join(out, "screen.json")
@@ -584,8 +584,8 @@ def figure(records, path: str = FIGURE) -> str:
 def main(argv=None) -> int:
     """The CLI: ``calibrate``, ``sweep``, ``figure``, ``knobs``, ``screen`` or
     ``confirm``."""
-    from experiments import checkpoint
-    from experiments.cli_parsing import run_stages
+    from experiments.study import checkpoint
+    from experiments.study.cli import run_stages
 
     parser = argparse.ArgumentParser(prog="python -m experiments.testbed",
                                      description=__doc__.split("\n\n")[0])

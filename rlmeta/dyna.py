@@ -82,7 +82,7 @@ MODEL_VARIANTS = {
     "known-termination": {"known_termination": True},
 }
 # The variant of `DynaConfig.paper` (unless literal): the one the ablation's selection rule
-# picked on paper-train (experiments/ablation.py; runs/ablation-<env>/ablation.md): its
+# picked on paper-train (experiments/ablation/; runs/ablation-<env>/ablation.md): its
 # criterion beats as-is's by more than 2 SE on Acrobot, and no other candidate's mean over
 # both envs is larger.
 PAPER_MODEL_VARIANT = "projection"

@@ -161,7 +161,7 @@ class MetaConfig:
       domain_randomisation: each training meta-episode's inner run draws its own env
         params from its env's distribution (`rlmeta.envs.randomisation`); the trainer
         itself only needs `MetaTrainer.play_per_run_params`: the study draws the params
-        (`experiments.study.train`). Off: the paper (one params object for all).
+        (`experiments.study.stages.train`). Off: the paper (one params object for all).
       model_error_features: the meta-state is the paper's 5 features followed by
         `error_features` (10 in all). Needs ``DynaConfig.diagnostics``. Off: the paper.
       rollout_length_actions: ``steps``, the paper's UP / DOWN / NOOP on K; or

@@ -43,7 +43,7 @@ def cli(args, env, **kw):
 def check_outputs(out, env_name, paper=True):
     """Every output file of a smoke study exists and parses, with the expected sizes
     (``paper``: the paper has the env, so results.md shows its row)."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     with open(os.path.join(out, "config.json")) as f:
         config = json.load(f)
@@ -110,7 +110,7 @@ def snapshot(directory):
 def no_space_for(monkeypatch, name):
     """Make every atomic write of a file whose path ends in ``name`` (e.g.
     ``figures/meta_training.png``) fail with ENOSPC at its fsync: the disk is full when
-    that file is written (`experiments.checkpoint.atomic_write_bytes`)."""
+    that file is written (`experiments.study.checkpoint.atomic_write_bytes`)."""
     real = os.fsync
 
     def fsync(fd):

@@ -46,7 +46,7 @@ def test_harness_times_and_writes(tmp_path):
 
 def test_plan_skip_counts_the_all_zero_shards_of_a_study(tmp_path):
     from benchmarks import plan_skip
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     (tmp_path / "train").mkdir()
     (tmp_path / "config.json").write_text(json.dumps(

@@ -1,4 +1,4 @@
-"""`experiments.checkpoint`: one generation back. Every save keeps the file it
+"""`experiments.study.checkpoint`: one generation back. Every save keeps the file it
 replaces as ``.prev``; a damaged latest file (a flipped byte, a truncation, a lost file)
 falls back to it with a one-line warning, the bad file kept as ``.corrupt-<UTC time>``;
 read-only loads change nothing; two bad files are an error that changes nothing.
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from experiments import checkpoint
-from experiments.checkpoint import CheckpointError
+from experiments.study import checkpoint
+from experiments.study.checkpoint import CheckpointError
 from helpers import flip_byte, snapshot, truncate
 
 DAMAGE = {"flipped byte": flip_byte, "truncated": truncate, "lost": os.unlink}
@@ -152,7 +152,8 @@ def test_report_refuses_to_report_from_a_fallback(tmp_path, capsys, monkeypatch)
     set aside and restored from ``.prev`` (as a resume would), another study's
     (``--compare-to``) is only read; either way the report, a batch short, is not
     written (exit 3, one line)."""
-    from experiments import report, run, study
+    from experiments import run
+    from experiments.study import report, stages
     from test_validation import SMOKE, _finish
 
     written = []
@@ -164,7 +165,7 @@ def test_report_refuses_to_report_from_a_fallback(tmp_path, capsys, monkeypatch)
         _finish(directory, config)
         _finish(directory, config)  # the same again: a .prev
     capsys.readouterr()
-    truncate(os.path.join(other, study.EVAL_CKPT))
+    truncate(os.path.join(other, stages.EVAL_CKPT))
     before = snapshot(other)
     args = [*SMOKE, "--out", out, "--stage", "report", "--compare-to", other]
     assert run.main(args) == 3
@@ -172,7 +173,7 @@ def test_report_refuses_to_report_from_a_fallback(tmp_path, capsys, monkeypatch)
     assert err.count("\n") == 1 and "a resume would fall back to" in err
     assert "the report needs the batch it lost" in err
     assert snapshot(other) == before and not written
-    truncate(os.path.join(out, study.EVAL_CKPT))
+    truncate(os.path.join(out, stages.EVAL_CKPT))
     assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 3
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "kept as" in err and "resuming from" in err

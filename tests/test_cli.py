@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from experiments import checkpoint
+from experiments.study import checkpoint
 from helpers import (REPO, check_outputs, cli, flip_byte, no_space_for, snapshot,
                      truncate)
 
@@ -262,7 +262,7 @@ def test_meta_probe_reproduces_the_study_and_resumes(run_env, smoke_acrobot, tmp
     study's evaluation of META and of every schedule (the same programs, the same keys);
     rerun, it computes nothing and writes the same report; RANDOM plays every
     meta-action."""
-    from experiments.study import EVAL_SEED_OFFSET, EVAL_CKPT
+    from experiments.study.stages import EVAL_SEED_OFFSET, EVAL_CKPT
 
     out = str(tmp_path / "probe")
     args = [smoke_acrobot, "--env-preset", "paper-test", "--env-params", SUBSTEPS,
@@ -300,7 +300,7 @@ def test_meta_probe_reuses_a_studys_schedule_rows(smoke_acrobot, tmp_path, capsy
     """--reuse-rows: on the study's test env and evaluation seeds the schedule rows are
     the study's own runs, taken, not recomputed (no schedule batch is played); on other
     seeds the probe is refused before it runs, naming what differs."""
-    from experiments.study import EVAL_CKPT, EVAL_SEED_OFFSET
+    from experiments.study.stages import EVAL_CKPT, EVAL_SEED_OFFSET
     from tools import meta_probe
 
     out = str(tmp_path / "reused")

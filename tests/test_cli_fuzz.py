@@ -18,7 +18,9 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from experiments import presets, run, study_config
+from experiments import run
+from experiments.study import config as study_config
+from experiments.study import presets
 from rlmeta import config_checks
 from rlmeta.envs import make, override, study_presets
 from test_validation import _numeric_fields, _replace

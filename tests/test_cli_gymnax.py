@@ -86,7 +86,8 @@ def test_refused_before_anything_is_written(tmp_path, capsys, args, message):
 
 
 def test_gymnax_presets_scale_with_the_step_limit():
-    from experiments import output, run
+    from experiments import run
+    from experiments.study import output
 
     small = run.parse(["--env", "gymnax:MountainCar-v0"])  # small is a gymnax env's default
     assert small.preset == "small"
@@ -101,7 +102,7 @@ def test_gymnax_presets_scale_with_the_step_limit():
 
 def test_overrides_reach_both_splits_of_our_envs():
     from experiments import run
-    from experiments.study_config import study_env
+    from experiments.study.config import study_env
 
     config = run.parse(["--env", "acrobot", "--preset", "smoke",
                         "--train-env-params", "gravity=10.5", "--test-env-params",

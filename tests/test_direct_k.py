@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import checkpoint, study
+from experiments.study import checkpoint, stages
 from rlmeta.dyna import make_dyna
 from rlmeta.envs import make
 from rlmeta.meta import MetaConfig, make_meta_trainer, num_actions, up_ladder
@@ -76,13 +76,13 @@ def test_a_direct_population_trains_falls_back_and_resumes_exactly(population, r
     with open(os.path.join(population, "config.json")) as f:
         recorded = json.load(f)["study"]["meta"]
     assert recorded["rollout_length_actions"] == "direct" and recorded["population"] == 2
-    saved = checkpoint.load(os.path.join(population, study.TRAIN_CKPT), readonly=True)
-    ks = np.asarray(saved["records"][study.member_name(1)]["rollout_lengths"])
+    saved = checkpoint.load(os.path.join(population, stages.TRAIN_CKPT), readonly=True)
+    ks = np.asarray(saved["records"][stages.member_name(1)]["rollout_lengths"])
     assert set(np.unique(ks)) <= set(up_ladder(32))  # every K a rung, chosen outright
     finished = snapshot(population)
     out = str(tmp_path / "damaged")
     shutil.copytree(population, out)
-    flip_byte(os.path.join(out, study.TRAIN_CKPT))
+    flip_byte(os.path.join(out, stages.TRAIN_CKPT))
     result = cli([*POPULATION, "--out", out], run_env, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "meta-batch 2/2" in result.stdout and "meta-batch 1/2" not in result.stdout

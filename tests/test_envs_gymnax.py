@@ -86,7 +86,7 @@ def _trajectory(env, params, num_steps=60):
 
 def test_one_env_object_per_name():
     # A study's train and test splits then share one trace and compiled program
-    # (experiments.study caches its jitted functions per env object).
+    # (experiments.study.stages caches its jitted functions per env object).
     env, params = make("gymnax:CartPole-v1")
     again, params_again = make("gymnax:CartPole-v1")
     assert again is env and params_again is params

@@ -1,4 +1,4 @@
-"""`experiments.cli_parsing.exit_status` and `run_stages`: how each way a CLI's stages can
+"""`experiments.study.cli.exit_status` and `run_stages`: how each way a CLI's stages can
 end maps to its exit status, with one error line on stderr (shared by the study,
 ablation, screen and probe CLIs). Nothing is compiled."""
 
@@ -9,9 +9,9 @@ import subprocess
 
 import pytest
 
-from experiments.checkpoint import CheckpointError
-from experiments.cli_parsing import INTERRUPTED, exit_status, run_stages
-from experiments.records import DivergedError
+from experiments.study.checkpoint import CheckpointError
+from experiments.study.cli import INTERRUPTED, exit_status, run_stages
+from experiments.study.records import DivergedError
 
 
 def _raising(error):

@@ -9,8 +9,9 @@ import os
 import subprocess
 import sys
 
-from experiments import ablation_report
-from experiments.ablation import BASELINE, cells, AblationConfig
+from experiments.ablation import report as ablation_report
+from experiments.ablation.design import BASELINE, cells
+from experiments.ablation.study import AblationConfig
 
 from helpers import REPO
 

@@ -31,7 +31,7 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 from helpers import FULL_OPTIMIZATION, tiny_config  # noqa: E402
 
-from experiments import fingerprint  # noqa: E402
+from experiments.study import fingerprint  # noqa: E402
 from rlmeta.dyna import make_dyna  # noqa: E402
 from rlmeta.envs import make  # noqa: E402
 from rlmeta.parallel import batch_mesh, shard_runs  # noqa: E402
@@ -73,7 +73,7 @@ def golden_batch(mesh=None):
 
 def golden_record(state, stats, plans, score) -> dict:
     """Every recorded number of a golden batch (JSON-ready); ``_machine`` (not compared)
-    is `experiments.fingerprint.machine`, the CPU that computed them."""
+    is `experiments.study.fingerprint.machine`, the CPU that computed them."""
     record = {f: np.asarray(getattr(stats, f)).tolist() for f in stats.__dataclass_fields__}
     record.update({"plan." + f: np.asarray(getattr(plans, f)).tolist()
                    for f in plans.__dataclass_fields__})

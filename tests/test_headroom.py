@@ -158,7 +158,7 @@ def _headroom(args, env, **kw):
 
 
 def _scores(out):
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     saved = checkpoint.load(os.path.join(out, "checkpoint.msgpack"), readonly=True)
     return {k: np.asarray(v) for k, v in dict(saved["scores"]).items()}

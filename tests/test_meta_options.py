@@ -210,7 +210,7 @@ def test_study_refuses_options_the_env_or_config_cannot_take():
     with a declared distribution, the error features need the diagnostics."""
     import dataclasses
 
-    from experiments.presets import preset_config
+    from experiments.study.presets import preset_config
 
     base = preset_config("gymnax:CartPole-v1", "smoke")
     with pytest.raises(ValueError, match="meta.domain_randomisation: gymnax:CartPole-v1"):

@@ -1,5 +1,5 @@
-"""The study's population (``--meta.population``, `experiments.study`): member s is the
-metareasoner that seed + s trains alone, bit for bit at the studies' compiles (XLA's
+"""The study's population (``--meta.population``, `experiments.study.stages`): member s is
+the metareasoner that seed + s trains alone, bit for bit at the studies' compiles (XLA's
 default optimisation; the test session's unoptimised compiles differ in the last bits,
 so these tests run the CLI at the defaults); a population's training resumes exactly and
 falls back one batch; status and the probe show each member. (A separate file from
@@ -17,7 +17,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import checkpoint, run, study
+from experiments import run
+from experiments.study import checkpoint, stages
 from helpers import REPO, cli, flip_byte, leaves_equal, snapshot
 
 
@@ -47,7 +48,7 @@ def studies(optimised_env, tmp_path_factory):
 
 
 def _train_checkpoint(directory):
-    return checkpoint.load(os.path.join(directory, study.TRAIN_CKPT), readonly=True)
+    return checkpoint.load(os.path.join(directory, stages.TRAIN_CKPT), readonly=True)
 
 
 def test_study_members_equal_lone_studies(studies):
@@ -57,7 +58,7 @@ def test_study_members_equal_lone_studies(studies):
     alone = _train_checkpoint(studies[4])
     assert leaves_equal(jax.tree.map(lambda x: x[1], saved["meta"]), alone["meta"])
     assert not leaves_equal(jax.tree.map(lambda x: x[0], saved["meta"]), alone["meta"])
-    records = saved["records"][study.member_name(4)]
+    records = saved["records"][stages.member_name(4)]
     assert sorted(records) == sorted(alone["records"])
     for name in records:
         np.testing.assert_array_equal(records[name], alone["records"][name])
@@ -73,7 +74,7 @@ def test_population_resumes_exactly_and_falls_back_one_batch(studies, optimised_
     finished = snapshot(studies["population"])
     out = str(tmp_path / "damaged")
     shutil.copytree(studies["population"], out)
-    latest = os.path.join(out, study.TRAIN_CKPT)
+    latest = os.path.join(out, stages.TRAIN_CKPT)
     assert int(checkpoint.load(checkpoint.prev_path(latest), readonly=True)["next_batch"]) == 1
     flip_byte(latest)
     result = cli([*POPULATION, "--out", out], optimised_env, timeout=600)
@@ -87,7 +88,7 @@ def test_population_resumes_exactly_and_falls_back_one_batch(studies, optimised_
 
 
 def test_status_shows_each_member(studies):
-    text = study.status(studies["population"])
+    text = stages.status(studies["population"])
     assert "train: 2/2 meta-batches (4 of 4 meta-episodes), a population of 2 (seeds 3-4)" \
         in text
     for seed in (3, 4):

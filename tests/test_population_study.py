@@ -1,6 +1,6 @@
 """The population study's statistics and report (`experiments.population`,
-`experiments.report.hierarchical_bootstrap`, `member_effect`) on hand-made probe reports:
-closed-form bootstrap spreads and ANOVA, the selection from V, the verdicts, the commands. Nothing is
+`experiments.study.report.hierarchical_bootstrap`, `member_effect`) on hand-made probe
+reports: closed-form bootstrap spreads and ANOVA, the selection from V, the verdicts, the commands. Nothing is
 compiled."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from experiments import population
-from experiments.report import hierarchical_bootstrap, member_effect, members_t_interval
+from experiments.study.report import (hierarchical_bootstrap, member_effect,
+                                      members_t_interval)
 from experiments.screen import train_probe_dir, validation_probe_dir
 
 

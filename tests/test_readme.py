@@ -21,8 +21,8 @@ README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
                       "README.md")
 SECTION = "## The library"
 
-# The smoke preset's run sizes (experiments/presets.py, preset "smoke": 3 phases of 200
-# real steps, 4 final evaluation episodes, 2 model epochs), but no learning-curve
+# The smoke preset's run sizes (experiments/study/presets.py, preset "smoke": 3 phases of
+# 200 real steps, 4 final evaluation episodes, 2 model epochs), but no learning-curve
 # evaluation episodes (the smoke preset has 2; 0 saves a fifth of the test's compile
 # time), applied on top of the paper's config so the rest of it (the paper preset's
 # model, K cap, network sizes) stays as the README has it.

@@ -1,11 +1,11 @@
-"""experiments.records: a batch's per-run records and the finiteness check."""
+"""experiments.study.records: a batch's per-run records and the finiteness check."""
 
 import jax
 import numpy as np
 import pytest
 from flax import struct
 
-from experiments import records
+from experiments.study import records
 from rlmeta.envs import make
 from rlmeta.envs.randomisation import randomise, ranges
 

@@ -1,10 +1,10 @@
-"""The report's statistics against hand-computed cases (`experiments.report`)."""
+"""The report's statistics against hand-computed cases (`experiments.study.report`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from experiments import report, study
+from experiments.study import report, stages
 
 
 def _results(scores: dict) -> dict:
@@ -124,14 +124,14 @@ def test_evaluation_seeds_match():
     the meta-training options, the approaches and the model do not."""
     base = {"env": "acrobot", "test_env_params": [], "seed": 0, "eval_batch_size": 50,
             "meta": {"batch_size": 10}, "approaches": ["META"]}
-    assert study.evaluation_seeds_match(base, {**base, "meta": {"batch_size": 50},
+    assert stages.evaluation_seeds_match(base, {**base, "meta": {"batch_size": 50},
                                                "approaches": ["K=0", "META"]})
     for change in ({"seed": 1}, {"eval_batch_size": 25}, {"env": "mountaincar"},
                    {"test_env_params": ["link_mass_1=0.9"]}):
-        assert not study.evaluation_seeds_match(base, {**base, **change}), change
-    assert not study.evaluation_seeds_match(base, {})  # no config.json there
+        assert not stages.evaluation_seeds_match(base, {**base, **change}), change
+    assert not stages.evaluation_seeds_match(base, {})  # no config.json there
     older = {k: v for k, v in base.items() if k != "test_env_params"}  # predates the option
-    assert study.evaluation_seeds_match(older, base)
+    assert stages.evaluation_seeds_match(older, base)
 
 
 def test_results_table_groups_studies_by_env(tmp_path, capsys):

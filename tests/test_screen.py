@@ -191,8 +191,8 @@ def test_winner_study_scores_meta_on_the_paper_study_evaluation_seeds():
     import json
 
     from experiments.run import parse
-    from experiments.study import evaluation_seeds_match
-    from experiments.study_config import identity
+    from experiments.study.config import identity
+    from experiments.study.stages import evaluation_seeds_match
 
     for env in ("acrobot", "mountaincar"):
         with open(os.path.join("runs", f"{env}-paper-projection", "config.json")) as f:
@@ -217,7 +217,7 @@ def test_status_reads_cells_and_probes_without_writing(tmp_path, monkeypatch):
     each probe's finished rows of the screen, the verdict so far; nothing written."""
     import json
 
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     monkeypatch.chdir(tmp_path)
     assert screen.main(["--env", "acrobot", "--stage", "status"]) == 0

@@ -1,5 +1,5 @@
 """The study's handling of a diverged run: one-line error naming the run and phase,
-exit 3, and the checkpoint of the last good batch intact (`experiments.study`)."""
+exit 3, and the checkpoint of the last good batch intact (`experiments.study.stages`)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from experiments import checkpoint, run, study
+from experiments import run
+from experiments.study import checkpoint, stages
 
 
 @struct.dataclass
@@ -69,7 +70,7 @@ def test_diverged_batch_stops_the_study_and_keeps_the_last_good_checkpoint(
                         "--meta-episodes", "6", "--meta.replay-capacity", "18",
                         "--no-progress"])
     trainer = _FakeTrainer(config.meta.batch_size, config.dyna.num_phases, diverge_at=1)
-    monkeypatch.setattr(study, "_setup",
+    monkeypatch.setattr(stages, "_setup",
                         lambda *a: (None, None, None, trainer, None, trainer.play))
     code = run.main(["--env", "mountaincar", "--preset", "smoke", "--out", out,
                      "--meta-episodes", "6", "--meta.replay-capacity", "18", "--no-progress",
@@ -78,7 +79,7 @@ def test_diverged_batch_stops_the_study_and_keeps_the_last_good_checkpoint(
     assert code == 3
     assert err == ("error: meta-training batch 2: run 1 diverged in phase 3 (a non-finite "
                    "loss, parameter or statistic); nothing of this batch was saved")
-    saved = checkpoint.load(os.path.join(out, study.TRAIN_CKPT))
+    saved = checkpoint.load(os.path.join(out, stages.TRAIN_CKPT))
     assert int(saved["next_batch"]) == 1  # the good first batch, not the diverged second
     assert np.asarray(saved["records"]["score"]).shape == (config.meta.batch_size,)
     assert not [f for f in os.listdir(os.path.join(out, "train")) if ".tmp-" in f]
@@ -115,19 +116,19 @@ def test_domain_randomised_training_draws_each_batch_params_from_its_own_stream(
         trainer = trainers["now"]
         return None, params, None, trainer, None, trainer.play
 
-    monkeypatch.setattr(study, "_setup", setup)
+    monkeypatch.setattr(stages, "_setup", setup)
     whole, resumed = str(tmp_path / "whole"), str(tmp_path / "resumed")
     trainers["now"] = _RandomisedFakeTrainer(b, config.dyna.num_phases, diverge_at=99)
     assert run.main([*args, "--out", whole]) == 0
     # Stopped after its first batch (the second diverges), then resumed.
     trainers["now"] = _RandomisedFakeTrainer(b, config.dyna.num_phases, diverge_at=1)
     assert run.main([*args, "--out", resumed]) == 3
-    assert int(checkpoint.load(os.path.join(resumed, study.TRAIN_CKPT))["next_batch"]) == 1
+    assert int(checkpoint.load(os.path.join(resumed, stages.TRAIN_CKPT))["next_batch"]) == 1
     trainers["now"] = _RandomisedFakeTrainer(b, config.dyna.num_phases, diverge_at=99)
     assert run.main([*args, "--out", resumed]) == 0
 
-    records = checkpoint.load(os.path.join(whole, study.TRAIN_CKPT))["records"]
-    root = jax.random.PRNGKey(5 + study.RANDOMISATION_SEED_OFFSET)
+    records = checkpoint.load(os.path.join(whole, stages.TRAIN_CKPT))["records"]
+    root = jax.random.PRNGKey(5 + stages.RANDOMISATION_SEED_OFFSET)
     expected = [randomise("mountaincar", params, jax.random.fold_in(root, j), b)
                 for j in range(config.meta_episodes // b)]
     for name in ranges("mountaincar", params):
@@ -137,7 +138,7 @@ def test_domain_randomised_training_draws_each_batch_params_from_its_own_stream(
     np.testing.assert_array_equal(np.asarray(records["score"]),
                                   np.asarray(records["env_params.gravity"]))
     assert len(np.unique(np.asarray(records["env_params.gravity"]))) == 6  # fresh per run
-    again = checkpoint.load(os.path.join(resumed, study.TRAIN_CKPT))["records"]
+    again = checkpoint.load(os.path.join(resumed, stages.TRAIN_CKPT))["records"]
     assert sorted(again) == sorted(records)
     for name in records:
         np.testing.assert_array_equal(np.asarray(again[name]), np.asarray(records[name]))

@@ -20,12 +20,15 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import (ablation, checkpoint, fingerprint, output, presets, resume, run,
-                         study, study_config)
+from experiments import run
+from experiments.ablation import study as ablation
+from experiments.study import checkpoint, fingerprint, output, presets, resume
+from experiments.study import config as study_config
+from experiments.study import stages as study_stages
+from experiments.study.lock import LOCK_NAME, LockedError, StudyLock
 from helpers import REPO, no_space_for
 from rlmeta import dyna as dyna_module
 from rlmeta.dyna import PAPER_TOTAL_STEPS, DynaConfig
-from experiments.lock import LOCK_NAME, LockedError, StudyLock
 
 SMOKE = ["--env", "mountaincar", "--preset", "smoke", "--no-progress"]
 
@@ -156,7 +159,7 @@ def test_messages_name_field_range_and_value():
 
 
 def test_seed_bound_matches_the_evaluation_offset():
-    assert study_config.MAX_SEED + study.EVAL_SEED_OFFSET == 2**32 - 1
+    assert study_config.MAX_SEED + study_stages.EVAL_SEED_OFFSET == 2**32 - 1
 
 
 @pytest.mark.parametrize("env", study_config.ENVS)
@@ -200,7 +203,7 @@ def test_paper_presets_literal_model_and_model_variant(env, monkeypatch):
 def test_paper_model_variant_is_the_committed_ablations_pick():
     """`PAPER_MODEL_VARIANT` is what the selection rule picks from the finished, committed
     ablations of both envs (recomputed here from their checkpoints)."""
-    from experiments import ablation_report
+    from experiments.ablation import report as ablation_report
 
     criteria = {}
     for env in study_config.ENVS:
@@ -264,7 +267,7 @@ def stages(monkeypatch):
         return stage
 
     for name in ("train", "evaluate", "report"):
-        monkeypatch.setattr(study, name, stub(name))
+        monkeypatch.setattr(study_stages, name, stub(name))
     return calls
 
 
@@ -273,12 +276,12 @@ def _finish(out, config):
     K is 0)."""
     b = config.meta.batch_size
     decisions = config.dyna.num_phases
-    checkpoint.save(os.path.join(out, study.TRAIN_CKPT),
+    checkpoint.save(os.path.join(out, study_stages.TRAIN_CKPT),
                     {"meta": {}, "next_batch": config.meta_episodes // b,
                      "records": {"score": np.zeros(config.meta_episodes),
                                  "rollout_lengths": np.zeros((config.meta_episodes, decisions)),
                                  "epsilon": np.ones(config.meta_episodes)}})
-    checkpoint.save(os.path.join(out, study.EVAL_CKPT),
+    checkpoint.save(os.path.join(out, study_stages.EVAL_CKPT),
                     {"results": {a: {"score": np.zeros(config.eval_runs),
                                      "rollout_lengths": np.zeros((config.eval_runs, decisions))}
                                  for a in config.approaches}})
@@ -297,7 +300,7 @@ def test_compare_to_refused_before_any_stage(tmp_path, capsys, stages):
 def test_compare_to_writes_the_comparison(tmp_path, capsys, monkeypatch):
     """The report stage of a finished study with --compare-to writes comparison.md and
     comparison.json (the table itself: tests/test_report.py)."""
-    from experiments import report
+    from experiments.study import report
 
     monkeypatch.setattr(report, "write_all", lambda *args: None)  # the rest of the report
     before, after = str(tmp_path / "before"), str(tmp_path / "after")
@@ -333,11 +336,11 @@ def test_status_reads_progress_without_the_lock(tmp_path, capsys, stages, live_p
     assert run.main([*SMOKE, "--out", out, "--stage", "status"]) == 2
     assert "no study in" in capsys.readouterr().err
     assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0  # records the study
-    checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {
+    checkpoint.save(os.path.join(out, study_stages.TRAIN_CKPT), {
         "meta": {}, "next_batch": 1,
         "records": {"score": np.array([-100.0, -150.0]),
                     "rollout_lengths": np.array([[0, 2, 4], [2, 2, 2]])}})
-    checkpoint.save(os.path.join(out, study.EVAL_CKPT),
+    checkpoint.save(os.path.join(out, study_stages.EVAL_CKPT),
                     {"results": {"K=0": {"score": np.array([-120.0, -140.0])}}})
     _lock(out, live_pid)  # a study running now
     before = sorted(os.listdir(out))
@@ -417,7 +420,7 @@ def test_no_space_during_a_stage_exit_3(tmp_path, capsys, monkeypatch, full):
     writes the new one: exit 3, one line naming that file; both files good, the latest
     still the last finished batch (the report stage's files: tests/test_cli.py)."""
     out = tmp_path / "out"
-    path = os.path.join(out, study.TRAIN_CKPT)
+    path = os.path.join(out, study_stages.TRAIN_CKPT)
 
     def train(config, out):  # two checkpoints written, then the disk is full
         checkpoint.save(path, {"next_batch": 1})
@@ -425,7 +428,7 @@ def test_no_space_during_a_stage_exit_3(tmp_path, capsys, monkeypatch, full):
         no_space_for(monkeypatch, os.path.join("train", full))
         checkpoint.save(path, {"next_batch": 3})
 
-    monkeypatch.setattr(study, "train", train)
+    monkeypatch.setattr(study_stages, "train", train)
     assert run.main([*SMOKE, "--out", str(out)]) == 3
     err = capsys.readouterr().err
     failed = os.path.join(out, "train", full)
@@ -488,7 +491,7 @@ def test_lock_released_on_interrupt(tmp_path, monkeypatch):
     def train(config, out):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(study, "train", train)
+    monkeypatch.setattr(study_stages, "train", train)
     out = str(tmp_path / "out")
     assert run.main([*SMOKE, "--out", out]) == 130
     assert not os.path.exists(os.path.join(out, LOCK_NAME))
@@ -511,14 +514,15 @@ def test_lock_unit(tmp_path):
 
 def test_code_fingerprint_files_and_exclusion(tmp_path, monkeypatch):
     for rel, text in [("rlmeta/a.py", "a = 1"), ("rlmeta/envs/b.py", "b = 2"),
-                      ("experiments/run.py", "run"), ("experiments/report.py", "report"),
+                      ("experiments/run.py", "run"),
+                      ("experiments/study/report.py", "report"),
                       ("experiments/notes.txt", "not code"), ("other/c.py", "outside")]:
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(text)
     first = fingerprint.code_fingerprint(str(tmp_path))
     assert sorted(first["files"]) == ["experiments/run.py", "rlmeta/a.py", "rlmeta/envs/b.py"]
     assert set(first["versions"]) == {"jax", "jaxlib"} and first["versions"]["jax"]
-    (tmp_path / "experiments/report.py").write_text("newer report")
+    (tmp_path / "experiments/study/report.py").write_text("newer report")
     assert fingerprint.code_fingerprint(str(tmp_path)) == first  # report may change
     (tmp_path / "rlmeta/envs/b.py").write_text("b = 3")
     (tmp_path / "rlmeta/new.py").write_text("")
@@ -528,7 +532,9 @@ def test_code_fingerprint_files_and_exclusion(tmp_path, monkeypatch):
     third = {**second, "versions": {"jax": "9.9", "jaxlib": second["versions"]["jaxlib"]}}
     assert fingerprint.changes(second, third) == [f"jax {second['versions']['jax']} -> 9.9"]
     real = fingerprint.code_fingerprint()
-    assert "rlmeta/dqn.py" in real["files"] and "experiments/report.py" not in real["files"]
+    assert "rlmeta/dqn.py" in real["files"] and "experiments/study/stages.py" in real["files"]
+    assert not set(fingerprint.EXCLUDED) & set(real["files"])  # the reports, at their paths
+    assert all(os.path.exists(os.path.join(REPO, rel)) for rel in fingerprint.EXCLUDED)
 
 
 def _other_code(monkeypatch, path="rlmeta/dqn.py"):
@@ -558,8 +564,8 @@ def test_resume_under_changed_code_refused_then_allowed(tmp_path, capsys, monkey
     assert _record(out)["code_fingerprint"] == recorded and not os.path.exists(
         os.path.join(out, LOCK_NAME))
     # Progress is read from the checkpoints: training done, evaluation half done.
-    checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {"next_batch": 2})
-    checkpoint.save(os.path.join(out, study.EVAL_CKPT),
+    checkpoint.save(os.path.join(out, study_stages.TRAIN_CKPT), {"next_batch": 2})
+    checkpoint.save(os.path.join(out, study_stages.EVAL_CKPT),
                     {"results": {"K=0": {"score": np.zeros(2)},
                                  "K=16": {"score": np.zeros(0)}}})
     assert run.main([*SMOKE, "--out", out, "--stage", "train"]) == 0  # nothing to train
@@ -602,7 +608,7 @@ def test_machines_recorded_per_batch_range(tmp_path, monkeypatch, stages):
     assert {k: first[k] for k in ("cpu", "arch", "features", "backend")} == fingerprint.machine()
     assert run.main([*SMOKE, "--out", out]) == 0  # same machine: not listed again
     assert _record(out)["machines"] == [first]
-    checkpoint.save(os.path.join(out, study.TRAIN_CKPT), {"next_batch": 1})
+    checkpoint.save(os.path.join(out, study_stages.TRAIN_CKPT), {"next_batch": 1})
     other = {**fingerprint.machine(), "cpu": "Other CPU", "features": ["avx", "avx512f"]}
     monkeypatch.setattr(fingerprint, "machine", lambda cpuinfo=None: other)
     assert run.main([*SMOKE, "--out", out]) == 0
@@ -619,7 +625,7 @@ def test_finished_study_reported_under_any_code(tmp_path, capsys, monkeypatch, s
     assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
     _finish(out, run.parse(SMOKE))
     before = _record(out)
-    _other_code(monkeypatch, "experiments/study.py")
+    _other_code(monkeypatch, "experiments/study/stages.py")
     assert run.main([*SMOKE, "--out", out]) == 0
     assert _record(out) == before
 
@@ -628,7 +634,7 @@ def test_corrupted_checkpoint_under_changed_code_exit_3(tmp_path, capsys, monkey
                                                        stages):
     out = str(tmp_path / "out")
     assert run.main([*SMOKE, "--out", out, "--stage", "report"]) == 0
-    path = os.path.join(out, study.TRAIN_CKPT)
+    path = os.path.join(out, study_stages.TRAIN_CKPT)
     checkpoint.save(path, {"next_batch": 1})
     with open(path, "r+b") as f:
         f.truncate(os.path.getsize(path) - 3)

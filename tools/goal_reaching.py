@@ -29,7 +29,7 @@ import sys
 
 import numpy as np
 
-from experiments import checkpoint
+from experiments.study import checkpoint
 
 # MountainCar paper presets: a time-out episode returns -199, the failed final score too.
 TIMEOUT_RETURN = -199.0

@@ -34,7 +34,7 @@ def load_probe(directory: str) -> tuple[dict, dict]:
 def shift(first: dict, second: dict, meta: str) -> dict:
     """``{row: {"edge": [on first, on second], "change": paired_difference}}`` for every
     row other than ``meta`` that both score lists hold (``{row: [runs]}``), paired by run."""
-    from experiments.report import paired_difference
+    from experiments.study.report import paired_difference
 
     for scores in (first, second):
         if meta not in scores:

@@ -9,8 +9,8 @@ Reads the study directories as `tools.results_table` does (``results.json``,
 per env, in the order the directories first name it; per approach other than K = 0, one
 marker per study (labelled with its model, `tools.results_table.model_label`): the mean
 paired difference of its final scores to its own K = 0 over the common evaluation seeds,
-with its 95% percentile bootstrap CI (`experiments.report.paired_difference`, the numbers
-of the study's results.md). Beside them, the paper's Table 1 mean of the approach minus
+with its 95% percentile bootstrap CI (`experiments.study.report.paired_difference`, the
+numbers of the study's results.md). Beside them, the paper's Table 1 mean of the approach minus
 its K = 0 mean: the paper gives no SE or CI for a difference (nor the per-run scores to
 compute one), so its points carry no interval. A population study's directory
 (``runs/population-<env>``) adds its META rows against its K = 0 on the same seeds: the
@@ -25,7 +25,7 @@ import argparse
 import os
 import sys
 
-from experiments.report import MODEL_FREE, paired_difference, save_png
+from experiments.study.report import MODEL_FREE, paired_difference, save_png
 from tools.results_table import ENV_NAMES, load_study, model_label, print_result
 
 DEFAULT_OUT = os.path.join("docs", "figures", "table1.png")

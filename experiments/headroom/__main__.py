@@ -14,15 +14,15 @@ from rlmeta.parallel import host_device_flag
 host_device_flag()
 
 import experiments.headroom as headroom_doc  # noqa: E402
-from experiments.cli_parsing import (Rejected, cli, exit_status, prescan,  # noqa: E402
-                                     qualify, run_stages)
+from experiments.study.cli import (Rejected, cli, exit_status, prescan,  # noqa: E402
+                                   qualify, run_stages)
 from experiments.headroom.study import HeadroomConfig  # noqa: E402
-from experiments.study_config import PRESETS  # noqa: E402
+from experiments.study.config import PRESETS  # noqa: E402
 
 
 def parse(argv) -> HeadroomConfig:
     """argv -> HeadroomConfig with the preset's inner config (ValueError on bad input)."""
-    from experiments.presets import preset_config
+    from experiments.study.presets import preset_config
     from rlmeta.envs import is_gymnax
 
     env = prescan(argv, "env", None, "acrobot")
@@ -36,7 +36,7 @@ def parse(argv) -> HeadroomConfig:
 
 def main(argv=None) -> int:
     from experiments.headroom import report, study
-    from experiments.lock import StudyLock
+    from experiments.study.lock import StudyLock
 
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
             return 0
         if config.pilot is not None and os.path.abspath(config.pilot) == os.path.abspath(out):
             raise ValueError("--pilot must be another study directory than --out")
-        from experiments.output import check_output_path
+        from experiments.study.output import check_output_path
 
         check_output_path(out)
         lock = StudyLock(out).acquire() if config.stage != "report" else None

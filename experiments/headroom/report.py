@@ -64,7 +64,7 @@ def _ci(row) -> str:
 
 def report(out: str) -> str:
     """Write headroom.md and headroom.json in ``out``; the markdown."""
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     result = analyse_study(out)
     design, record = result["design"], result["record"]

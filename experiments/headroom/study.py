@@ -280,7 +280,7 @@ def load_scores(out: str) -> dict:
     ``{decision: {name: [N, F]}}``), from its config.json and checkpoint."""
     import numpy as np
 
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     with open(os.path.join(out, "config.json")) as f:
         record = json.load(f)
@@ -399,9 +399,9 @@ def identity(config: HeadroomConfig, design: Design) -> dict:
 def prepare(config: HeadroomConfig, out: str) -> tuple[Design, dict]:
     """Resolve the design (from the pilot if given), check ``out`` holds this study or
     nothing, and record it; ``(design, record)``. ValueError if ``out`` holds another."""
-    from experiments import checkpoint, fingerprint
-    from experiments.output import check_output_path
-    from experiments.resume import git_commit, utc_now
+    from experiments.study import checkpoint, fingerprint
+    from experiments.study.output import check_output_path
+    from experiments.study.resume import git_commit, utc_now
 
     check_output_path(out)
     path = os.path.join(out, "config.json")
@@ -435,7 +435,7 @@ def prepare(config: HeadroomConfig, out: str) -> tuple[Design, dict]:
 
 
 def _saved(out: str) -> dict:
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     path = os.path.join(out, CKPT)
     if checkpoint.exists(path):
@@ -462,7 +462,7 @@ def status(out: str) -> str:
     """How far the study in ``out`` is (read-only)."""
     import numpy as np
 
-    from experiments import checkpoint
+    from experiments.study import checkpoint
 
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
@@ -492,9 +492,9 @@ def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> N
     import numpy as np
     from tqdm import tqdm
 
-    from experiments import checkpoint
-    from experiments.records import dataclass_fields
-    from experiments.resume import check_code, note_machine
+    from experiments.study import checkpoint
+    from experiments.study.records import dataclass_fields
+    from experiments.study.resume import check_code, note_machine
     from rlmeta import forking
     from rlmeta.dyna import make_dyna
     from rlmeta.meta import error_features, features
@@ -610,7 +610,7 @@ def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> N
                 score = np.asarray(to_host(run_branches(states, kset[k_index[sl]],
                                                         keys[sl])), np.float64)
                 if not np.all(np.isfinite(score)):
-                    from experiments.records import DivergedError
+                    from experiments.study.records import DivergedError
 
                     raise DivergedError(f"decision {decision} batch "
                                         f"{b0 // config.batch_size + 1}: a non-finite score")

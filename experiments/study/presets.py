@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from experiments.study_config import PAPER_PRESETS, StudyConfig, check_gymnax_preset
+from experiments.study.config import PAPER_PRESETS, StudyConfig, check_gymnax_preset
 from rlmeta.dyna import DynaConfig
 from rlmeta.meta import MetaConfig
 from rlmeta.model import ModelConfig

@@ -220,8 +220,8 @@ def exit_status(error: BaseException, *, bad_input: int = 2, unwritable: int = 3
     import subprocess
     import sys
 
-    from experiments.checkpoint import CheckpointError
-    from experiments.records import DivergedError
+    from experiments.study.checkpoint import CheckpointError
+    from experiments.study.records import DivergedError
 
     if isinstance(error, KeyboardInterrupt):
         return interrupted()

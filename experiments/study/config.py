@@ -4,7 +4,7 @@
 its ``__post_init__`` calls `validate`, so no invalid one can be built. `study_env` builds
 a split's env from it. `identity` is what a study records as the fields that define its
 results, and `identity_differences` compares a recorded identity with a config (on resume).
-The presets' values are in `experiments.presets`.
+The presets' values are in `experiments.study.presets`.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """The ablation's report: paired differences, the selection rule, diagnostics.
 
-A pure function of the checkpoint (like `experiments.report`, it is left out of the code
-fingerprint, so it may be re-run under newer code). Writes ``ablation.md``,
+A pure function of the checkpoint (like `experiments.study.report`, it is left out of the
+code fingerprint, so it may be re-run under newer code). Writes ``ablation.md``,
 ``ablation.json``, ``runs.csv``, ``phases.csv`` and ``figures/`` into the ablation's
-directory. The rule (`experiments.ablation_design.RULE`) needs both envs: it is applied
+directory. The rule (`experiments.ablation.design.RULE`) needs both envs: it is applied
 when the other env's finished ablation sits beside this one
 (``ablation-<other env>[-<preset>]``); rerun ``--stage report`` of the first env once the
 second is done.
@@ -18,10 +18,11 @@ import os
 
 import numpy as np
 
-from experiments.ablation_design import BASELINE, NOT_CANDIDATES, RULE, cells
-from experiments.checkpoint import atomic_write_text
-from experiments.report import (FAILED_AT_OR_BELOW, HORIZONS, _nanmean, _save, bootstrap_ci,
-                                diagnostics_figure, has_diagnostics, kstep_errors, mean_se)
+from experiments.ablation.design import BASELINE, NOT_CANDIDATES, RULE, cells
+from experiments.study.checkpoint import atomic_write_text
+from experiments.study.report import (FAILED_AT_OR_BELOW, HORIZONS, _nanmean, _save,
+                                      bootstrap_ci, diagnostics_figure, has_diagnostics,
+                                      kstep_errors, mean_se)
 
 ENVS = ("mountaincar", "acrobot")
 

@@ -23,10 +23,10 @@ import numpy as np
 from flax import serialization
 from tqdm import tqdm
 
-from experiments import checkpoint
-from experiments.checkpoint import CheckpointError
-from experiments.records import (append_batch, check_finite, dataclass_fields,
-                                 randomised_params)
+from experiments.study import checkpoint
+from experiments.study.checkpoint import CheckpointError
+from experiments.study.records import (append_batch, check_finite, dataclass_fields,
+                                       randomised_params)
 from rlmeta import schedules
 from rlmeta.dyna import make_dyna
 from rlmeta.meta import make_meta_trainer, make_population, member, population_keys
@@ -51,7 +51,7 @@ _BUILT: dict = {}
 def _setup(config, split, batch_size):
     """``(env, params, dyna, trainer, mesh, play)`` of ``split``; ``play`` is the jitted
     `trainer.play`, shared by every call with the same static setup."""
-    from experiments.study_config import study_env
+    from experiments.study.config import study_env
 
     env, params = study_env(config, split)
     key = (id(env), config.dyna, config.meta, int(params.max_steps_in_episode), batch_size)
@@ -256,7 +256,7 @@ def evaluate(config, out):
 
 def report(config, out):
     """Write the results table, CSV/JSON and figures from the checkpoints."""
-    from experiments import report as reporting
+    from experiments.study import report as reporting
 
     eval_path = os.path.join(out, EVAL_CKPT)
     if not checkpoint.exists(eval_path):
@@ -338,7 +338,7 @@ def status(out: str, per: int = 100) -> str:
     from its previous one, and a ``fallback:`` line says which fallback a resume would
     make (nothing is renamed here: `checkpoint.load` with ``readonly``).
     """
-    from experiments.report import mean_se
+    from experiments.study.report import mean_se
 
     record = _load_record(out, required=True)
     study = record["study"]

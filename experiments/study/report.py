@@ -10,7 +10,7 @@ import os
 
 import numpy as np
 
-from experiments.checkpoint import atomic_write_bytes, atomic_write_text
+from experiments.study.checkpoint import atomic_write_bytes, atomic_write_text
 
 # The paper's Table 1: mean (SE) over 100 runs on the test envs (also SPEC section 4).
 PAPER_TABLE = {
@@ -305,8 +305,8 @@ def comparison(before: dict, after: dict, approaches, paired: bool = False) -> d
     """Per approach scored in both studies' evaluations (``{approach: {"score": [...]}}``):
     n, mean and SE of each, the difference after - before, its SE as of independent
     samples and whether it is within two SEs. With ``paired`` (the two evaluations used
-    the same seeds, `experiments.study.evaluation_seeds_match`) also ``paired``: after -
-    before run by run (`paired_difference`). Pairing by seed is valid whatever either
+    the same seeds, `experiments.study.stages.evaluation_seeds_match`) also ``paired``:
+    after - before run by run (`paired_difference`). Pairing by seed is valid whatever either
     code did with its seeds; it narrows the SE as far as the paired runs share their
     random streams (at one commit a heuristic's runs are the same runs; a revision that
     changed the key order leaves them unrelated, and the paired SE then about equals the
@@ -330,10 +330,10 @@ def meta_against_before(before: dict, after: dict) -> dict:
     paired run by run: ``{"meta": [mean, SE] of after's META, "approaches": {approach:
     {"before": [mean, SE], "paired": after's META minus it}}}``; {} unless ``after``
     scored META. Only meaningful when the two evaluations used the same seeds
-    (`experiments.study.evaluation_seeds_match`): a study that computes only META (a new
-    metareasoner) then reads Table 1 against another study's heuristic rows, which at one
+    (`experiments.study.stages.evaluation_seeds_match`): a study that computes only META (a
+    new metareasoner) then reads Table 1 against another study's heuristic rows, which at one
     commit are the very runs it would have computed."""
-    from experiments.study_config import APPROACHES
+    from experiments.study.config import APPROACHES
 
     if "META" not in after:
         return {}

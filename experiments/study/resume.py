@@ -10,7 +10,7 @@ import subprocess
 import sys
 import time
 
-from experiments.study_config import StudyConfig
+from experiments.study.config import StudyConfig
 
 
 def pending_work(config: StudyConfig, out: str) -> str | None:
@@ -22,11 +22,11 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
     checkpoint is replaced by its previous one here (`checkpoint.load`: the bad file set
     aside, one warning line); both bad raise `CheckpointError` (reported as such, exit 3).
     """
-    from experiments import checkpoint, study
+    from experiments.study import checkpoint, stages
 
     if config.stage in ("all", "train") and "META" in config.approaches:
         num_batches = config.meta_episodes // config.meta.batch_size
-        path = os.path.join(out, study.TRAIN_CKPT)
+        path = os.path.join(out, stages.TRAIN_CKPT)
         try:
             done = int(checkpoint.load(path)["next_batch"]) if checkpoint.exists(path) else 0
         except (KeyError, TypeError, ValueError) as e:
@@ -38,7 +38,7 @@ def pending_work(config: StudyConfig, out: str) -> str | None:
         import numpy as np
 
         num_batches = config.eval_runs // config.eval_batch_size
-        path = os.path.join(out, study.EVAL_CKPT)
+        path = os.path.join(out, stages.EVAL_CKPT)
         try:
             results = dict(checkpoint.load(path)["results"]) if checkpoint.exists(path) else {}
             for approach in config.approaches:
@@ -66,7 +66,7 @@ def check_code(config: StudyConfig, out: str, record: dict, pending: str | None)
     ValueError if this command would compute a batch under code other than the study's and
     ``--allow-code-change`` is not given.
     """
-    from experiments import fingerprint
+    from experiments.study import fingerprint
 
     now = fingerprint.code_fingerprint()
     old = record.get("code_fingerprint")
@@ -107,13 +107,13 @@ def note_machine(record: dict, pending: str | None) -> bool:
     """Append this machine to ``record["machines"]`` (config.json) if it differs from the
     last one listed; returns whether it did.
 
-    Each entry is `experiments.fingerprint.machine` plus ``"from"`` (the first batch it
-    computed, e.g. ``"train batch 120/200"``) and ``"time"``. The same code and seed give
+    Each entry is `experiments.study.fingerprint.machine` plus ``"from"`` (the first batch
+    it computed, e.g. ``"train batch 120/200"``) and ``"time"``. The same code and seed give
     the same bits only on the same kind of CPU (docs/studies.md), so this list says which
     batches an exact rerun needs which machine for. ``pending`` None (nothing to compute:
     a report) records nothing.
     """
-    from experiments import fingerprint
+    from experiments.study import fingerprint
 
     if pending is None:
         return False
@@ -144,7 +144,7 @@ def _git_clean_at(commit: str) -> bool:
     """Whether HEAD is ``commit`` and the fingerprinted sources have no local changes."""
     if not commit or git_commit() != commit:
         return False
-    from experiments import fingerprint
+    from experiments.study import fingerprint
 
     status = _git("status", "--porcelain", "--", *fingerprint.SOURCE_DIRS)
     if status is None:

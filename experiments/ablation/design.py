@@ -1,6 +1,6 @@
 """The model-fidelity ablation's design, fixed before any run: its cells (`cells`), the
 baseline variant and the selection rule (`RULE`). Shared by the ablation's runs
-(`experiments.ablation`) and its report (`experiments.ablation_report`)."""
+(`experiments.ablation`) and its report (`experiments.ablation.report`)."""
 
 from __future__ import annotations
 

@@ -1,10 +1,10 @@
 """The code fingerprint of a study: which program computed its checkpoints.
 
 `code_fingerprint` hashes every ``rlmeta/**/*.py`` and ``experiments/**/*.py`` source
-(relative path and bytes) except ``experiments/report.py`` (the report is a pure function
-of the checkpoints, so it may be re-run under newer code), plus the jax and jaxlib
-versions. ``experiments.run`` records it in ``config.json`` and compares it on resume
-(docs/studies.md).
+(relative path and bytes) except the reports, `EXCLUDED` (``experiments/study/report.py``,
+``experiments/ablation/report.py``: a report is a pure function of the checkpoints, so it
+may be re-run under newer code), plus the jax and jaxlib versions. ``experiments.run``
+records it in ``config.json`` and compares it on resume (docs/studies.md).
 
 `machine` describes the CPU that computes: XLA:CPU compiles for the host's instruction
 set (vector width, fused multiply-add), so the same program and seed give the same bits
@@ -19,9 +19,9 @@ import platform
 from importlib import metadata
 
 SOURCE_DIRS = ("rlmeta", "experiments")
-EXCLUDED = ("experiments/report.py", "experiments/ablation_report.py")
+EXCLUDED = ("experiments/study/report.py", "experiments/ablation/report.py")
 VERSIONED = ("jax", "jaxlib")
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _version(package: str) -> str | None:

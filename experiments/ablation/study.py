@@ -12,7 +12,7 @@ study uses (``--seed``; the studies use 0 and 0 + 1,000,003). Every cell runs th
 (tests/test_ablation.py checks it), so its scores pair with every variant.
 
 Cells run in order (K = 0 first, then each variant's K > 0), one checkpoint per batch
-(atomic); the same command resumes. The report (`experiments.ablation_report`) is written
+(atomic); the same command resumes. The report (`experiments.ablation.report`) is written
 when every cell is done: ``ablation.md``, ``ablation.json``, ``runs.csv``, ``phases.csv``,
 ``figures/``. The selection rule (`RULE`) is recorded in ``config.json`` when the ablation
 starts, before any run, and applied in the report once both envs' ablations are finished.
@@ -33,7 +33,7 @@ from rlmeta.parallel import host_device_flag
 
 host_device_flag()
 
-from experiments.ablation_design import BASELINE, RULE, cells  # noqa: E402
+from experiments.ablation.design import BASELINE, RULE, cells  # noqa: E402
 from rlmeta import config_checks as cc  # noqa: E402
 from rlmeta.dyna import MODEL_VARIANTS, DynaConfig  # noqa: E402
 
@@ -107,9 +107,9 @@ CKPT = "checkpoint.msgpack"
 
 def parse(argv) -> AblationConfig:
     """argv -> AblationConfig (ValueError / SystemExit on bad input)."""
-    from experiments.cli_parsing import Rejected, cli, prescan, qualify
-    from experiments.presets import preset_config
-    from experiments.study_config import ENVS, PRESETS
+    from experiments.study.cli import Rejected, cli, prescan, qualify
+    from experiments.study.config import ENVS, PRESETS
+    from experiments.study.presets import preset_config
 
     env = prescan(argv, "env", ENVS, "acrobot")
     preset = prescan(argv, "preset", PRESETS, "paper")
@@ -127,10 +127,10 @@ def prepare(config: AblationConfig, out: str) -> None:
     """Record a new ablation in ``out`` (config.json with the rule, commit, fingerprint), or
     check that the one there is this one and that its code is this code while cells are
     left (ValueError, one line)."""
-    from experiments import checkpoint, fingerprint
-    from experiments.output import check_output_path
-    from experiments.resume import git_commit, utc_now
-    from experiments.study_config import identity_differences
+    from experiments.study import checkpoint, fingerprint
+    from experiments.study.config import identity_differences
+    from experiments.study.output import check_output_path
+    from experiments.study.resume import git_commit, utc_now
 
     check_output_path(out)
     path = os.path.join(out, "config.json")
@@ -162,8 +162,8 @@ def prepare(config: AblationConfig, out: str) -> None:
 
 def load_results(out: str) -> dict:
     """``{cell name: records}`` from the checkpoint (empty if none; a damaged latest file
-    falls back to its previous one, `experiments.checkpoint.load`)."""
-    from experiments import checkpoint
+    falls back to its previous one, `experiments.study.checkpoint.load`)."""
+    from experiments.study import checkpoint
 
     path = os.path.join(out, CKPT)
     return dict(checkpoint.load(path)["results"]) if checkpoint.exists(path) else {}
@@ -184,8 +184,8 @@ def run_cells(config: AblationConfig, out: str) -> None:
     import numpy as np
     from tqdm import tqdm
 
-    from experiments import checkpoint
-    from experiments.records import append_batch, check_finite, dataclass_fields
+    from experiments.study import checkpoint
+    from experiments.study.records import append_batch, check_finite, dataclass_fields
     from rlmeta.dyna import make_dyna
     from rlmeta.envs import make
     from rlmeta.parallel import batch_mesh, shard_runs, to_host
@@ -229,10 +229,10 @@ def run_cells(config: AblationConfig, out: str) -> None:
 
 def main(argv=None) -> int:
     """The CLI: parse, lock and record the output directory, run the cells, report."""
-    from experiments.checkpoint import CheckpointError
-    from experiments.cli_parsing import exit_status, run_stages
-    from experiments.lock import StudyLock
-    from experiments.output import check_output_path
+    from experiments.study.checkpoint import CheckpointError
+    from experiments.study.cli import exit_status, run_stages
+    from experiments.study.lock import StudyLock
+    from experiments.study.output import check_output_path
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -248,19 +248,15 @@ def main(argv=None) -> int:
         if config.stage in ("all", "run"):
             run_cells(config, out)
         if config.stage in ("all", "report"):
-            from experiments import ablation_report
+            from experiments.ablation import report
 
             left = pending(config, out)
             if left:
                 raise CheckpointError(f"{len(left)} cells are not finished ({left[0]}, ...): "
                                       "run --stage run first")
-            print(ablation_report.write_all(config, out, load_results(out)), end="")
+            print(report.write_all(config, out, load_results(out)), end="")
 
     try:
         return run_stages(stages)
     finally:
         lock.release()
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -8,11 +8,11 @@ import json
 import os
 import sys
 
-from experiments.cli_parsing import error_text
-from experiments.resume import (check_code, git_commit, note_machine, pending_work, short_list,
-                                utc_now)
-from experiments.study_config import (StudyConfig, env_declares, identity, identity_differences,
-                                      study_env)
+from experiments.study.cli import error_text
+from experiments.study.config import (StudyConfig, env_declares, identity,
+                                      identity_differences, study_env)
+from experiments.study.resume import (check_code, git_commit, note_machine, pending_work,
+                                      short_list, utc_now)
 
 
 def output_dir(config: StudyConfig) -> str:
@@ -43,7 +43,7 @@ def check_output_path(out: str) -> None:
 
     Refused: an existing non-directory, a path that cannot be created, a non-empty
     directory without a study's ``config.json`` (only ``.lock`` is tolerated there).
-    An unwritable directory is found when the lock is taken (`experiments.lock`).
+    An unwritable directory is found when the lock is taken (`experiments.study.lock`).
     """
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"--out {out} exists and is not a directory")
@@ -68,9 +68,9 @@ def prepare_output(config: StudyConfig) -> str:
     fingerprint and machine (`note_machine`, also on every resume). An existing one must
     have the same identity (`identity_differences`) and pass `check_code`. ValueError (one
     line) if not; OSError if it cannot be written.
-    The caller holds the directory's lock (`experiments.lock`).
+    The caller holds the directory's lock (`experiments.study.lock`).
     """
-    from experiments import checkpoint, fingerprint
+    from experiments.study import checkpoint, fingerprint
 
     out = output_dir(config)
     check_output_path(out)
@@ -114,8 +114,8 @@ def prepare_output(config: StudyConfig) -> str:
 def check_comparison(other: str, out: str) -> None:
     """ValueError (one line) unless ``other`` (``--compare-to``) is another directory
     holding a study's evaluation results."""
-    from experiments import checkpoint
-    from experiments.study import EVAL_CKPT
+    from experiments.study import checkpoint
+    from experiments.study.stages import EVAL_CKPT
 
     if os.path.realpath(other) == os.path.realpath(out):
         raise ValueError(f"--compare-to {other} is this study's own directory")
@@ -126,7 +126,7 @@ def check_comparison(other: str, out: str) -> None:
 
 def take_lock(config: StudyConfig):
     """Check the output path and lock it (process 0 only): the held `StudyLock`."""
-    from experiments.lock import StudyLock
+    from experiments.study.lock import StudyLock
 
     out = output_dir(config)
     check_output_path(out)
