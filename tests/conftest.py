@@ -6,6 +6,8 @@ Arrays not explicitly sharded live on device 0, so single-device tests are unaff
 """
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -22,16 +24,31 @@ TEST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_em
 if "xla_backend_optimization_level" not in flags:
     flags = f"{flags} {TEST_COMPILE_FLAGS}"
 os.environ["XLA_FLAGS"] = flags.strip()
+# One persistent compilation cache for the whole test run, shared by both xdist workers
+# and the CLI subprocesses (`run_env`): many files compile the same small programs (a
+# tiny Dyna phase, a smoke study's batch), and a program compiled once is then read back
+# (the same executable, so the same bits). Removed at the end of the run.
+CACHE_DIR = os.path.join(tempfile.gettempdir(), "rlmeta-test-jax-cache-"
+                         + os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid())))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", CACHE_DIR)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The controller (not an xdist worker) removes the run's compilation cache."""
+    if not hasattr(session.config, "workerinput"):
+        shutil.rmtree(CACHE_DIR, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
-def run_env(tmp_path_factory):
-    """Subprocess env sharing one persistent compilation cache across the runs."""
+def run_env():
+    """Subprocess env sharing the run's persistent compilation cache (`CACHE_DIR`)."""
     from helpers import REPO  # imported here: helpers imports jax, after XLA_FLAGS above
 
     env = dict(os.environ)
     env.update(
-        JAX_COMPILATION_CACHE_DIR=str(tmp_path_factory.mktemp("jax-cache")),
+        JAX_COMPILATION_CACHE_DIR=os.environ["JAX_COMPILATION_CACHE_DIR"],
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
         PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""),
