@@ -383,6 +383,9 @@ def one_step_answers(config: TestbedConfig, params: TestbedParams, rollout_lengt
         raise ValueError(f"rollout_lengths must have {d} entries, got {ks.shape}")
     if not 0 <= decision < d:
         raise ValueError(f"decision {decision} outside [0, {d})")
+    bad = [k for k in choices if not 0 <= k <= config.max_rollout_length]
+    if bad:
+        raise ValueError(f"choices {bad} outside [0, {config.max_rollout_length}]")
     own = int(ks[decision])
     if own not in choices:
         raise ValueError(f"choices {choices} lack the schedule's K {own} at decision {decision}")

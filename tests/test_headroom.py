@@ -125,6 +125,31 @@ def test_the_leave_one_out_ridge_is_the_refit_without_the_run():
         np.testing.assert_allclose(got[i], x[i] @ beta, rtol=1e-9, atol=1e-9)
 
 
+def test_load_scores_reads_the_lanes_in_the_studys_order(tmp_path):
+    """Lanes are (K, run, replicate) in that order; `load_scores` gives [run, K, replicate]."""
+    import dataclasses
+
+    from experiments.headroom import study
+    from experiments.study import checkpoint
+
+    design = study.Design(schedule="K=16", schedule_rollout_lengths=(16, 16, 16),
+                          decisions=(2,), rollout_lengths=((0, 8, 16),), runs=3,
+                          replicates=2, common_random_numbers=True)
+    out = str(tmp_path)
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump({"design": dataclasses.asdict(design), "headroom": {}}, f)
+    lanes = np.arange(design.lanes(0), dtype=np.float64)
+    checkpoint.save(os.path.join(out, study.CKPT),
+                    {"scores": {"2": lanes}, "features": {"2": {"paper": np.zeros((3, 5))}},
+                     "seconds": {}})
+    scores = study.load_scores(out)["scores"][2]
+    assert scores.shape == (3, 3, 2)
+    for i in range(3):
+        for k in range(3):
+            for r in range(2):
+                assert scores[i, k, r] == k * 3 * 2 + i * 2 + r
+
+
 def test_the_estimators_refuse_bad_shapes():
     with pytest.raises(ValueError, match=r"\[runs, K, replicates\]"):
         analysis.mean_effects(np.zeros((4, 3)), 0)
@@ -175,7 +200,7 @@ def finished(run_env, tmp_path_factory):
 def test_the_cli_runs_a_gymnax_env_end_to_end(finished):
     out, done = finished
     text = open(os.path.join(out, "headroom.md")).read()
-    assert "## Decision 1" in text and "## Decision 3" in text and "**Headline.**" in text
+    assert "## Decision 1" in text and "## Decision 3" in text and "**Headline** (finished" in text
     reported = json.load(open(os.path.join(out, "headroom.json")))
     assert set(reported["decisions"]) == {"1", "3"}
     assert reported["design"]["rollout_lengths"] == [[0, 8, 16, 32], [0, 8, 16, 32]]

@@ -57,6 +57,9 @@ def main(argv=None) -> int:
         return exit_status(e)
 
     def stages():
+        if config.stage == "report":  # a pure function of the directory
+            print(report.report(out), end="")
+            return
         design, record = study.prepare(config, out)
         if config.stage == "prepare":
             print(study.status(out))

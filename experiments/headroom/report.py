@@ -41,21 +41,30 @@ def analyse_study(out: str) -> dict:
 
 
 def headline(decisions: dict) -> dict:
-    """The largest oracle gain and the largest feature gain (paper's or model-error
-    features) over the decisions, with their CIs, and whether every CI covers 0."""
+    """Over the finished decisions: the largest cross-fitted oracle gain and the largest
+    feature gain (paper's or model-error features), each with its CI (the largest of
+    several estimates: its CI is not adjusted for the choice); the upper end of the
+    in-sample oracle's CIs (biased up: an upper bound on what any controller of this
+    state gains by one deviation); and whether any controller's CI lies above 0: a K's
+    mean effect (a constant deviation), the best constant deviation chosen on other
+    runs, the feature controllers, or the cross-fitted oracle."""
     if not decisions:
         return {}
     oracle = max(decisions, key=lambda d: decisions[d]["oracle_gain"]["mean"])
     feature = max(((d, name) for d in decisions for name in ("paper", "model_error")),
                   key=lambda dn: decisions[dn[0]]["feature_gain"][dn[1]]["mean"])
-    intervals = [decisions[d]["oracle_gain"]["ci95"] for d in decisions] + [
-        decisions[d]["feature_gain"][n]["ci95"] for d in decisions
-        for n in ("paper", "model_error")]
+    controllers = []
+    for d, rows in decisions.items():
+        own = rows["rollout_lengths"].index(rows["own"])
+        controllers += [e["ci95"] for j, e in enumerate(rows["mean_effects"]) if j != own]
+        controllers += [g["ci95"] for g in rows["feature_gain"].values()]
+        controllers.append(rows["oracle_gain"]["ci95"])
+    upper = max(rows["oracle_gain_in_sample"]["ci95"][1] for rows in decisions.values())
     return {"oracle": {"decision": oracle, **decisions[oracle]["oracle_gain"]},
             "feature": {"decision": feature[0], "features": feature[1],
                         **decisions[feature[0]]["feature_gain"][feature[1]]},
-            "all_cover_zero": all(lo <= 0.0 <= hi for lo, hi in intervals),
-            "any_above_zero": any(lo > 0.0 for lo, _ in intervals)}
+            "in_sample_upper": upper,
+            "any_above_zero": any(lo > 0.0 for lo, _ in controllers)}
 
 
 def _ci(row) -> str:
@@ -91,16 +100,26 @@ def report(out: str) -> str:
                   f"{p['predicted_se']:.2f}; detectable interaction SD "
                   f"{p['detectable_interaction_sd']:.1f}.", ""]
     hl = result["headline"]
+    finished = sorted(result["decisions"])
+    missing = [d for d in design.decisions if d not in result["decisions"]]
+    if missing:
+        lines += [f"Finished decisions: {', '.join(map(str, finished)) or 'none'}; still to "
+                  f"compute: {', '.join(map(str, missing))}.", ""]
     if hl:
-        verdict = ("every CI covers 0: to within these CIs, no controller that sees this "
-                   "state beats the schedule by deviating at one decision"
-                   if hl["all_cover_zero"] else
-                   "some CI lies above 0" if hl["any_above_zero"] else
-                   "no CI lies above 0 (some lie below: deviating there loses)")
-        lines += [f"**Headline.** Largest oracle gain: {_ci(hl['oracle'])} at decision "
-                  f"{hl['oracle']['decision']}; largest feature gain: {_ci(hl['feature'])} "
-                  f"at decision {hl['feature']['decision']} ({hl['feature']['features']} "
-                  f"features); {verdict}.", ""]
+        verdict = ("some controller's CI lies above 0 (a K's mean effect, a constant or "
+                   "feature controller, or the oracle)" if hl["any_above_zero"] else
+                   "no controller's CI lies above 0 (no K's mean effect, no constant or "
+                   "feature controller, no cross-fitted oracle): no controller that sees "
+                   "this state is shown to beat the schedule by deviating at one decision")
+        lines += [f"**Headline** (finished decisions {', '.join(map(str, finished))}). "
+                  f"Largest cross-fitted oracle gain: {_ci(hl['oracle'])} at decision "
+                  f"{hl['oracle']['decision']} (a lower bound: each run's K is picked on "
+                  f"half its replicates); largest feature gain: {_ci(hl['feature'])} at "
+                  f"decision {hl['feature']['decision']} ({hl['feature']['features']} "
+                  f"features); the largest of several estimates each, their CIs not "
+                  f"adjusted for the choice. Upper bound on any one-step gain: the "
+                  f"in-sample oracle's CIs end at most at {hl['in_sample_upper']:+.1f}. "
+                  f"Verdict: {verdict}.", ""]
     for decision, rows in result["decisions"].items():
         ks = rows["rollout_lengths"]
         lines += [f"## Decision {decision} (schedule's K = {rows['own']}; schedule mean "
@@ -109,6 +128,9 @@ def report(out: str) -> str:
                   "|---|" + "---|" * len(ks),
                   "| a. mean effect vs own K | " + " | ".join(
                       "0" if k == rows["own"] else _ci(e)
+                      for k, e in zip(ks, rows["mean_effects"])) + " |",
+                  "| a. its SE | " + " | ".join(
+                      "-" if k == rows["own"] else f"{e['se']:.2f}"
                       for k, e in zip(ks, rows["mean_effects"])) + " |",
                   "| c. per-run effect SD beyond noise | " + " | ".join(
                       f"{s:.1f}" for s in rows["heterogeneity"]["per_k_sd"]) + " |", ""]
@@ -119,8 +141,10 @@ def report(out: str) -> str:
                   f"- c. heterogeneity, pooled over K: SD {het['sd']:.1f} "
                   f"[{het['ci95'][0]:.1f}, {het['ci95'][1]:.1f}]; runs x K interaction "
                   f"F({het['df'][0]}, {het['df'][1]}) = {het['f']:.2f}, p = {het['p']:.3f}",
-                  f"- d. oracle one-step gain, cross-fitted: {_ci(rows['oracle_gain'])} "
-                  f"(in-sample, biased up: {_ci(rows['oracle_gain_in_sample'])})"]
+                  f"- d. oracle one-step gain, cross-fitted (a lower bound; below 0 only by "
+                  f"its noisy picks, since the schedule's own K is among the choices): "
+                  f"{_ci(rows['oracle_gain'])} (in-sample, biased up: "
+                  f"{_ci(rows['oracle_gain_in_sample'])})"]
         for name, words in FEATURE_SETS.items():
             g = rows["feature_gain"][name]
             lines.append(f"- e. feature one-step gain, {words}: {_ci(g)} (K chosen: "

@@ -30,8 +30,7 @@ from rlmeta.dyna import DynaConfig
 # Seed roots no other study uses (studies: 0 and 1_000_003; ablation: 2_000_029; probes:
 # 3_000_017; validation envs: 4_000_037 and 5_000_011; testbed: 6_000_011; randomised
 # meta-training: seed + 7_000_003).
-HEADROOM_SEED = 8_000_009
-PILOT_SEED = 9_000_011
+HEADROOM_SEED = 8_000_009  # the pilots: --seed 9000011 (docs/studies.md)
 # The best schedule on Table 1 (the projecting model's studies, paper-test): the
 # baseline every branch returns to.
 BEST_SCHEDULE = {"acrobot": "INC-DEC", "mountaincar": "K=32"}
@@ -136,7 +135,7 @@ class HeadroomConfig:
     """The inner Dyna-DQN run (the preset's)."""
 
     def __post_init__(self):
-        cc.check_count("runs", self.runs, 2)
+        cc.check_count("runs", self.runs, 2, _BRANCH_SALT - 1)  # run keys fold in 0..N-1
         cc.check_count("replicates", self.replicates, 2)
         if self.replicates % 2:
             raise ValueError(f"replicates must be even (the oracle is cross-fitted on "
@@ -317,10 +316,17 @@ def design_from_pilot(config: HeadroomConfig, pilot: str) -> tuple[Design, dict]
     if not data["scores"]:
         raise ValueError(f"--pilot {pilot}: no finished decision in the pilot")
     pilot_config = data["record"]["headroom"]
-    if pilot_config["env"] != config.env or pilot_config["split"] != config.split or \
-            pilot_config["dyna"] != json.loads(json.dumps(dataclasses.asdict(config.dyna))):
-        raise ValueError(f"--pilot {pilot}: another env, split or inner config than this study")
     pilot_design = data["design"]
+    wanted = {"env": (pilot_config["env"], config.env),
+              "split": (pilot_config["split"], config.split),
+              "env params": (list(pilot_config["env_params"]), list(config.env_params)),
+              "inner config": (pilot_config["dyna"],
+                               json.loads(json.dumps(dataclasses.asdict(config.dyna)))),
+              "schedule": (pilot_design.schedule, resolve_schedule(config))}
+    differ = [name for name, (theirs, ours) in wanted.items() if theirs != ours]
+    if differ:
+        raise ValueError(f"--pilot {pilot}: another study than this one (differs in: "
+                         f"{', '.join(differ)})")
     noises, seconds = {}, []
     for j, decision in enumerate(pilot_design.decisions):
         if decision not in data["scores"]:
@@ -336,7 +342,8 @@ def design_from_pilot(config: HeadroomConfig, pilot: str) -> tuple[Design, dict]
     independent_var = max(max(n["independent_variance"]) for n in noises.values())
     crn_mean = sum(sum(n["paired_variance"]) for n in noises.values())
     ind_mean = sum(sum(n["independent_variance"]) for n in noises.values())
-    crn = crn_mean <= ind_mean
+    # A pilot with independent keys measures no common-random-numbers pairing.
+    crn = pilot_design.common_random_numbers and crn_mean <= ind_mean
     paired = crn_var if crn else independent_var
     tau2 = max(max(n["heterogeneity_variance"]) for n in noises.values())
     replicates = 4
@@ -357,12 +364,15 @@ def design_from_pilot(config: HeadroomConfig, pilot: str) -> tuple[Design, dict]
     while cost(design) is not None and cost(design) > config.budget_hours * 3600 and \
             len(design.decisions) > 2:
         middle = list(design.decisions[1:-1])
-        drop = middle[len(middle) // 2]  # the most central of the middle ones
+        drop = middle[len(middle) // 2]  # the middle one (of two: the later)
         dropped.append(drop)
         design = resolve_design(config, runs, replicates, crn,
                                 tuple(d for d in design.decisions if d != drop))
     se = config.effect / (analysis.Z_ALPHA + analysis.Z_POWER)
-    residual = max(n["residual_variance"] for n in noises.values())
+    # The interaction's error term: the within-run K x replicate residual, which with
+    # independent keys is the replicates' own variance.
+    residual = max((n["residual_variance"] if crn else n["within_sd"] ** 2)
+                   for n in noises.values())
     detectable = analysis.detectable_heterogeneity(
         residual, runs, min(len(s) for s in design.rollout_lengths), replicates)
     record = {
@@ -405,24 +415,41 @@ def prepare(config: HeadroomConfig, out: str) -> tuple[Design, dict]:
 
     check_output_path(out)
     path = os.path.join(out, "config.json")
-    power = None
-    if config.pilot is not None:
-        design, power = design_from_pilot(config, config.pilot)
-    else:
-        design = resolve_design(config)
-    ident = identity(config, design)
     if os.path.exists(path):
+        # A study's design is what its config.json recorded: a design from a pilot is
+        # not recomputed (the cost estimate depends on the machine), only checked to be
+        # the one this command asks for.
         with open(path) as f:
             record = json.load(f)
+        recorded_design = design_from_record(record["design"])
+        if "power" in record:
+            if config.pilot is None or os.path.abspath(config.pilot) != os.path.abspath(
+                    record["power"]["pilot"]):
+                raise ValueError(f"{out} took its design from the pilot "
+                                 f"{record['power']['pilot']}: resume it with --pilot "
+                                 f"{record['power']['pilot']}")
+            design = recorded_design
+        else:
+            if config.pilot is not None:
+                raise ValueError(f"{out} holds a study designed without a pilot; use "
+                                 "another --out")
+            design = resolve_design(config)
+        ident = identity(config, design)
         recorded = dict(record["headroom"])
         differ = sorted(k for k in ident if recorded.get(k) != ident[k])
-        if design_from_record(record["design"]) != design:
+        if recorded_design != design:
             differ.append("design (decisions, K sets, runs, replicates, common random "
                           "numbers)")
         if differ:
             raise ValueError(f"{out} holds another headroom study (differs in: "
                              f"{', '.join(differ)}); use another --out")
         return design, record
+    power = None
+    if config.pilot is not None:
+        design, power = design_from_pilot(config, config.pilot)
+    else:
+        design = resolve_design(config)
+    ident = identity(config, design)
     os.makedirs(out, exist_ok=True)
     record = {"headroom": ident, "design": dataclasses.asdict(design),
               "preset": config.preset, "created": utc_now(), "git_commit": git_commit(),
