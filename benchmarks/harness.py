@@ -185,7 +185,8 @@ def _version(dist: str) -> str | None:
         return None
 
 
-def _git(path: Path, *cmd: str) -> str | None:
+def git_output(path: Path, *cmd: str) -> str | None:
+    """``git cmd...`` run in ``path``: its stripped stdout, or None if git fails."""
     try:
         return subprocess.run(["git", *cmd], cwd=path, capture_output=True, text=True,
                               check=True).stdout.strip()
@@ -199,8 +200,8 @@ def rlmeta_source() -> dict:
     import rlmeta
 
     path = Path(rlmeta.__file__).resolve().parent
-    status = _git(path, "status", "--porcelain", "--", ".")
-    return {"rlmeta_path": str(path), "rlmeta_commit": _git(path, "rev-parse", "HEAD"),
+    status = git_output(path, "status", "--porcelain", "--", ".")
+    return {"rlmeta_path": str(path), "rlmeta_commit": git_output(path, "rev-parse", "HEAD"),
             "rlmeta_dirty": None if status is None else bool(status)}
 
 

@@ -243,20 +243,12 @@ def cpu_model() -> dict:
             "avx512": avx512, "cpus": os.cpu_count()}
 
 
-def _git(*cmd: str) -> str | None:
-    try:
-        return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def git_state() -> dict:
     """The checkout's commit and whether the code the figures depend on (rlmeta/,
     benchmarks/, pyproject.toml) has uncommitted changes to tracked files."""
-    status = _git("status", "--porcelain", "--untracked-files=no", "--",
+    status = harness.git_output(REPO, "status", "--porcelain", "--untracked-files=no", "--",
                   "rlmeta", "benchmarks", "pyproject.toml")
-    return {"commit": _git("rev-parse", "HEAD"),
+    return {"commit": harness.git_output(REPO, "rev-parse", "HEAD"),
             "dirty": None if status is None else bool(status),
             "scope": "rlmeta/, benchmarks/"}
 
