@@ -25,6 +25,7 @@ def testbed_forks(config, params, rollout_lengths, decision: int, choices, runs:
     import jax
     import jax.numpy as jnp
 
+    from experiments.headroom.study import _BRANCH_SALT
     from rlmeta import forking
     from rlmeta.meta import features
     from rlmeta.testbed import make_testbed
@@ -39,7 +40,7 @@ def testbed_forks(config, params, rollout_lengths, decision: int, choices, runs:
     k_before = ks[decision - 1] if decision > 0 else 0
     feats = jax.vmap(lambda s: features(s, k_before, config.total_steps,
                                         config.episode_limit, config.max_rollout_length))(last)
-    branch_root = jax.random.fold_in(jax.random.fold_in(root, 0xF02C), decision)
+    branch_root = jax.random.fold_in(jax.random.fold_in(root, _BRANCH_SALT), decision)
     choice = jnp.asarray(choices, jnp.int32)
 
     def branch(i, j, r):

@@ -472,13 +472,18 @@ def _saved(out: str) -> dict:
     return {"scores": {}, "features": {}, "seconds": {}}
 
 
-def pending(design: Design, saved: dict, batch_size: int) -> str | None:
-    """The next batch to compute (``"decision 5 batch 3/16"``), or None when done."""
+def forks_done(scores: dict, decision: int) -> int:
+    """Forks of ``decision`` with a score in a checkpoint's ``scores`` (pending ones are
+    NaN; a decision not begun has none)."""
     import numpy as np
 
+    return int(np.sum(np.isfinite(np.asarray(scores.get(str(decision), []), np.float64))))
+
+
+def pending(design: Design, saved: dict, batch_size: int) -> str | None:
+    """The next batch to compute (``"decision 5 batch 3/16"``), or None when done."""
     for j, decision in enumerate(design.decisions):
-        flat = np.asarray(saved["scores"].get(str(decision), []), np.float64)
-        done = int(np.sum(np.isfinite(flat))) if flat.size else 0
+        done = forks_done(saved["scores"], decision)
         if done < design.lanes(j):
             total = design.lanes(j) // batch_size
             return f"decision {decision} batch {done // batch_size + 1}/{total}"
@@ -487,8 +492,6 @@ def pending(design: Design, saved: dict, batch_size: int) -> str | None:
 
 def status(out: str) -> str:
     """How far the study in ``out`` is (read-only)."""
-    import numpy as np
-
     from experiments.study import checkpoint
 
     path = os.path.join(out, "config.json")
@@ -505,8 +508,7 @@ def status(out: str) -> str:
              f"{' (common random numbers)' if design.common_random_numbers else ''}, "
              f"commit {record.get('git_commit')}"]
     for j, decision in enumerate(design.decisions):
-        flat = np.asarray(dict(saved["scores"]).get(str(decision), []), np.float64)
-        done = int(np.sum(np.isfinite(flat))) if flat.size else 0
+        done = forks_done(dict(saved["scores"]), decision)
         lines.append(f"  decision {decision}: K {list(design.rollout_lengths[j])}, "
                      f"{done}/{design.lanes(j)} forks")
     return "\n".join(lines)
@@ -554,9 +556,7 @@ def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> N
                 "model_error": jnp.concatenate([paper, error_features(stats, k_before)])}
 
     total = sum(design.lanes(j) for j in range(len(design.decisions)))
-    done = sum(int(np.sum(np.isfinite(np.asarray(saved["scores"].get(str(dec), []),
-                                                 np.float64))))
-               for dec in design.decisions)
+    done = sum(forks_done(saved["scores"], dec) for dec in design.decisions)
     base = None  # host copy of the N base states at the previous decision
     previous = None
     with tqdm(total=total, initial=done, desc="headroom", unit="fork",
@@ -565,9 +565,8 @@ def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> N
             lanes = design.lanes(j)
             flat = np.asarray(saved["scores"].get(str(decision), np.full(lanes, np.nan)),
                               np.float64).copy()
-            later_left = any(not np.all(np.isfinite(np.asarray(
-                saved["scores"].get(str(dec), [np.nan]), np.float64)))
-                for dec in design.decisions[j:])
+            later_left = any(forks_done(saved["scores"], dec) < design.lanes(i)
+                             for i, dec in enumerate(design.decisions) if i >= j)
             if not later_left:
                 continue
             # The base runs at this decision: from the start (the first decision), else
