@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -101,11 +102,31 @@ def fit_noise(moments: dict) -> dict:
             "outcome_noise": float(np.sqrt(outcome2))}
 
 
-def _schedule_gains(config, params) -> dict:
+@functools.lru_cache(maxsize=None)
+def _schedule_rollout_lengths(num_phases: int, cap: int) -> tuple:
     from rlmeta import schedules
 
-    return {row: tb.schedule_value(config, params, np.asarray(schedules.rollout_lengths(
-        row, config.num_phases, config.max_rollout_length))) for row in SCHEDULE_ROWS}
+    return tuple(np.clip(np.asarray(schedules.rollout_lengths(row, num_phases, cap)), 0, cap)
+                 for row in SCHEDULE_ROWS)
+
+
+def _schedule_gains(config, params) -> dict:
+    """Each schedule row's `rlmeta.testbed.schedule_value` (one gain table for all)."""
+    table = tb.gain_table(config, params)
+    dist = tb.quality_distribution(config, params)
+    # schedule_value's arithmetic exactly (the free fit's center_step, on a flat ridge,
+    # follows the optimiser's path: the same bits keep the committed calibration's)
+    return {row: float(sum(table[t, k] @ dist[t] for t, k in enumerate(ks))) for row, ks in zip(
+        SCHEDULE_ROWS, _schedule_rollout_lengths(config.num_phases,
+                                                 config.max_rollout_length))}
+
+
+# The effect fit's box: log curvature, center_start, center_step, center_trend (the
+# centers in log2(1 + K): 15 is K ~ 33000). The fit is refitted within it only when its
+# free solution leaves it: MountainCar's schedule means (the gain still rising at K = 32)
+# send the free fit to a degenerate line, curvature -> 0 with centers in the thousands
+# and base_gain absorbing the rest.
+FIT_BOUNDS = ([np.log(1e-3), -15.0, 0.0, -15.0], [np.log(10.0), 15.0, 5.0, 15.0])
 
 
 def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
@@ -114,7 +135,8 @@ def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
     squares to the schedules' mean scores minus K = 0's, then ``start_return`` and
     ``base_gain`` so that the first J and K = 0's mean score are the study's. With
     ``center_step`` given, that one is held there and the other three fitted (how much
-    runs differ is not identified: `knob_sweep` moves it so)."""
+    runs differ is not identified: `knob_sweep` moves it so). Refitted within
+    `FIT_BOUNDS` when the free fit leaves them."""
     from scipy.optimize import least_squares
 
     target = np.array([moments[r]["mean"] - moments["K=0"]["mean"] for r in SCHEDULE_ROWS[1:]])
@@ -128,11 +150,18 @@ def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
         gains = _schedule_gains(config, shaped(x))
         return np.array([gains[r] - gains["K=0"] for r in SCHEDULE_ROWS[1:]]) - target
 
-    best = None
-    for start in ([0.0, 0.0, 0.5, 0.0], [1.0, 1.0, 0.5, 1.0], [-1.0, 2.0, 0.2, -1.0]):
-        found = least_squares(residual, start)
-        if best is None or found.cost < best.cost:
-            best = found
+    def fitted(**bounds):
+        best = None
+        for start in ([0.0, 0.0, 0.5, 0.0], [1.0, 1.0, 0.5, 1.0], [-1.0, 2.0, 0.2, -1.0]):
+            found = least_squares(residual, start, **bounds)
+            if best is None or found.cost < best.cost:
+                best = found
+        return best
+
+    best = fitted()
+    low, high = FIT_BOUNDS
+    if np.any(best.x < low) or np.any(best.x > high):  # a degenerate line: refit in the box
+        best = fitted(bounds=FIT_BOUNDS)
     params = shaped(best.x)
     k0 = _schedule_gains(config, params)["K=0"]
     start_return = moments["K=0"]["first_j"]
@@ -141,10 +170,21 @@ def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
     return params, dict(zip(SCHEDULE_ROWS[1:], residual(best.x).tolist()))
 
 
+def study_shape(study_dir: str) -> tb.TestbedConfig:
+    """The testbed of a study's shape: its number of decisions, phase length and K cap
+    (its config.json), J's scale the 200-step episode both envs have (SPEC)."""
+    with open(os.path.join(study_dir, "config.json")) as f:
+        dyna = json.load(f)["study"]["dyna"]
+    return tb.TestbedConfig(num_phases=dyna["total_steps"] // dyna["phase_steps"],
+                            phase_steps=dyna["phase_steps"],
+                            max_rollout_length=dyna["max_rollout_length"], episode_limit=200)
+
+
 def calibrate(study_dir: str = STUDY, config: tb.TestbedConfig | None = None) -> dict:
     """The calibrated testbed of ``study_dir``: moments, noise, fitted params, the fit's
-    residuals and the known answers (JSON-ready)."""
-    config = config or tb.TestbedConfig(episode_limit=200)
+    residuals and the known answers (JSON-ready). The testbed's shape is the study's
+    (`study_shape`) unless ``config`` is given."""
+    config = config or study_shape(study_dir)
     moments = study_moments(study_dir)
     noise = fit_noise(moments)
     params, residuals = fit_effects(config, moments, tb.TestbedParams(

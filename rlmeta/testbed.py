@@ -415,5 +415,44 @@ def one_step_answers(config: TestbedConfig, params: TestbedParams, rollout_lengt
     return {"mean_effects": mean.tolist(),
             "oracle_gain": float(np.max(effects, axis=0) @ pi),
             "per_k_sd": np.sqrt(np.maximum(variances, 0.0)).tolist(),
-            "heterogeneity_sd": float(np.sqrt(np.mean(variances[others]))),
+            "heterogeneity_sd": float(np.sqrt(max(np.mean(variances[others]), 0.0))),
             "state_share": float(np.mean(between) / np.mean(total))}
+
+
+def error_feature_gain(config: TestbedConfig, params: TestbedParams, rollout_lengths,
+                       decision: int, choices, grid_points: int = 4001) -> float:
+    """The exact one-step gain of the best controller that sees this phase's model-error
+    feature only: at ``decision`` (0-based) it picks the K of ``choices`` with the highest
+    posterior mean effect against the schedule's own given the feature ``f = -(Q - 1 - q)
+    * error_level_step + reveal_noise * z`` (`make_testbed`'s ``phase``), the rest of the
+    run under the schedule ``rollout_lengths [D]``. With ``reveal_noise`` = 0 it is
+    ``one_step_answers``' ``oracle_gain``; as it grows, the gain falls to the best single
+    K's mean effect (>= 0: the schedule's own K is a choice). The integral over ``f`` is
+    a trapezoid rule on ``grid_points`` points spanning 8 SDs beyond the levels."""
+    ks = np.clip(np.asarray(rollout_lengths, np.int64), 0, config.max_rollout_length)
+    choices = [int(k) for k in choices]
+    if ks.shape != (config.num_phases,):
+        raise ValueError(f"rollout_lengths must have {config.num_phases} entries, "
+                         f"got {ks.shape}")
+    if not 0 <= decision < config.num_phases:
+        raise ValueError(f"decision {decision} outside [0, {config.num_phases})")
+    own = int(ks[decision])
+    if own not in choices:
+        raise ValueError(f"choices {choices} lack the schedule's K {own} at decision {decision}")
+    table = gain_table(config, params)[decision]  # [K + 1, Q]
+    effects = table[choices] - table[own]  # [K, Q]
+    pi = quality_distribution(config, params)[decision]
+    sigma = float(params.reveal_noise)
+    if sigma <= 0:
+        return float(np.max(effects, axis=0) @ pi)
+    q = config.quality_levels
+    levels = -(q - 1 - np.arange(q)) * float(params.error_level_step)
+    f = np.linspace(levels.min() - 8 * sigma, levels.max() + 8 * sigma, grid_points)
+    density = np.exp(-0.5 * ((f[:, None] - levels[None]) / sigma) ** 2) / (
+        sigma * np.sqrt(2 * np.pi))  # [F, Q]: p(f | q)
+    joint = density * pi[None]  # p(f, q)
+    # For each f the chosen K maximises sum_q p(f, q) effect(K, q); integrate that max.
+    best = np.max(joint @ effects.T, axis=1)  # [F]
+    from scipy.integrate import trapezoid
+
+    return float(trapezoid(best, f))

@@ -270,3 +270,67 @@ def test_the_design_from_a_pilot_is_recorded_before_any_fork(finished, run_env, 
     assert record["design"]["replicates"] == 4
     assert power["predicted_se"] <= power["target_se"] + 1e-9
     assert not os.path.exists(os.path.join(main, "checkpoint.msgpack"))
+
+
+def _fake_headroom(config, params, decisions, ks, choices, se=0.5):
+    """A headroom.json's rows as a study would report the testbed ``params`` exactly
+    (1-based decisions), each measured with SE ``se``."""
+    from experiments.headroom.calibrate import exact_rows
+
+    design = {"schedule_rollout_lengths": [int(k) for k in ks]}
+    reported = {"design": design, "decisions": {  # each K set holds the schedule's own
+        str(d): {"rollout_lengths": sorted({*choices, int(ks[d - 1])})} for d in decisions}}
+    exact = exact_rows(config, params, reported)
+    for d, rows in reported["decisions"].items():
+        sd = exact[d]["heterogeneity_sd"]
+        rows["heterogeneity"] = {"sd": sd, "variance": sd ** 2,
+                                 "ci95": [max(sd - 1.96 * se, 0.0), sd + 1.96 * se]}
+        rows["feature_gain"] = {"paper": {"mean": exact[d]["error_feature_gain"], "se": se}}
+    return reported
+
+
+def test_the_calibration_recovers_the_knobs_of_a_known_testbed():
+    """`experiments.headroom.calibrate`: rows measured from a testbed of known
+    center_step and reveal_noise give back both (the schedules' means, which say nothing
+    of them, from the committed Acrobot calibration)."""
+    from experiments import testbed as et
+    from experiments.headroom import calibrate
+
+    path = os.path.join(REPO, "runs", "testbed", "calibration.json")
+    config, base = et.load_calibration(path)
+    moments = json.load(open(path))["moments"]
+    truth, _ = et.fit_effects(config, moments, base, center_step=2.0)
+    truth = truth.replace(reveal_noise=40.0)
+    reported = _fake_headroom(config, truth, (2, 5, 8, 11), SCHEDULE, (0, 8, 32))
+    grid = (0.0, 1.0, 1.5, 2.0, 2.5, 3.0)
+    steps = calibrate.fit_center_step(config, moments, base, reported, grid)
+    assert steps["point"] == 2.0
+    assert steps["confidence_set"][0] <= 2.0 <= steps["confidence_set"][1]
+    assert steps["confidence_set"] != [0.0, 3.0]  # the rows do narrow it
+    reveal = calibrate.fit_reveal_noise(config, steps["params"], reported)
+    assert reveal["point"] == 40.0
+
+
+def test_the_calibration_cli_and_the_figure_read_committed_pilots(tmp_path):
+    """`python -m experiments.headroom.calibrate --no-predict` on the committed MountainCar
+    pilot writes its fit and table; `tools.headroom_figure` draws the pilots, and both
+    refuse a directory without a report in one line."""
+    from experiments.headroom import calibrate
+    from tools import headroom_figure
+
+    pilot = os.path.join(REPO, "runs", "headroom-mountaincar-pilot")
+    out = str(tmp_path / "fit")
+    assert calibrate.main(["--headroom", pilot, "--study", os.path.join(
+        REPO, "runs", "mountaincar-paper-projection"), "--population", os.path.join(
+        REPO, "runs", "population-mountaincar"), "--out", out, "--no-predict"]) == 0
+    record = json.load(open(os.path.join(out, "calibration.json")))
+    assert record["decisions"] == ["6"] and record["predictions"] == {}
+    assert record["config"]["num_phases"] == 15  # the study's shape, not Acrobot's
+    text = open(os.path.join(out, "prediction.md")).read()
+    assert "| 6 |" in text and "population -4.1" in text
+    png = headroom_figure.figure([pilot, os.path.join(REPO, "runs",
+                                                      "headroom-acrobot-pilot")],
+                                 str(tmp_path / "h.png"))
+    assert os.path.getsize(png) > 10_000
+    assert headroom_figure.main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
+    assert calibrate.main(["--headroom", str(tmp_path), "--study", "x", "--out", out]) == 2

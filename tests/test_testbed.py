@@ -307,3 +307,34 @@ def test_the_schedules_do_not_say_how_much_runs_differ():
         fits.append([known["schedules"][r] for r in et.SCHEDULE_ROWS])
     np.testing.assert_allclose(fits[0], fits[1], atol=0.05)
     assert gaps[1] > gaps[0] + 10.0
+
+
+def test_the_error_feature_gain_against_its_limits_and_a_simulation():
+    """`rlmeta.testbed.error_feature_gain`: with the feature exact it is the oracle gain;
+    with it buried in noise it is the best single K's mean effect; in between it falls
+    monotonically, and matches a Monte Carlo of the Bayes controller it integrates."""
+    config = tb.TestbedConfig()
+    params = tb.TestbedParams(curvature=0.3, center_start=-1.0, center_step=1.5)
+    ks = np.asarray(schedules.rollout_lengths("INC-DEC", 12, 32))
+    choices = (0, 8, 23, 32)
+    exact = tb.one_step_answers(config, params, ks, 4, choices)
+    assert exact["oracle_gain"] > max(exact["mean_effects"]) + 1.0  # runs do differ
+    gains = [tb.error_feature_gain(config, params.replace(reveal_noise=s), ks, 4, choices)
+             for s in (0.0, 10.0, 40.0, 160.0, 1e5)]
+    assert gains[0] == pytest.approx(exact["oracle_gain"], abs=1e-9)
+    assert gains[-1] == pytest.approx(max(exact["mean_effects"]), abs=1e-3)
+    assert all(a >= b - 1e-9 for a, b in zip(gains, gains[1:]))
+    # Monte Carlo at reveal_noise 40: draw q and the feature, pick by the posterior mean.
+    rng = np.random.default_rng(0)
+    table = tb.gain_table(config, params)[4]
+    effects = table[list(choices)] - table[int(ks[4])]  # [K, Q]
+    pi = tb.quality_distribution(config, params)[4]
+    levels = -(4 - np.arange(5)) * 40.0
+    q = rng.choice(5, size=400_000, p=pi)
+    f = levels[q] + 40.0 * rng.normal(size=q.size)
+    posterior = pi * np.exp(-0.5 * ((f[:, None] - levels) / 40.0) ** 2)
+    chosen = np.argmax(posterior @ effects.T, axis=1)
+    simulated = effects[chosen, q]
+    assert gains[2] == pytest.approx(simulated.mean(), abs=4 * simulated.std() / np.sqrt(q.size))
+    with pytest.raises(ValueError, match="lack the schedule's K"):
+        tb.error_feature_gain(config, params, ks, 4, (0, 32))
