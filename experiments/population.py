@@ -30,10 +30,17 @@ is scored greedily from K = 0 by the probe (`experiments.probe`), in three probe
 ``results.md`` / ``results.json`` (`report`) hold the member rows, the population row
 with its hierarchical CI and the members' spread, and the selected and ensemble rows,
 each against the best schedule.
+
+A second arm, ``--arm direct`` (`DIRECT`, its rule `DIRECT_RULE`): the same design with
+one meta-action per K of the UP ladder (``--meta.rollout-length-actions direct``), S = 3
+members (seeds 1-3, one training, ``runs/population-<env>-direct/members-1-3``), its own
+P, V and T probes in ``runs/population-<env>-direct/``, and every row also against the
+paper-action members of the same seeds, paired run by run on T.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -79,25 +86,75 @@ RULE = (
     "both envs: the same five seeds with domain-randomised meta-training, by this rule."
 )
 
+DIRECT_RULE = (
+    "Direct-K population rule (fixed before any member is scored on paper-test; "
+    "MountainCar first; Acrobot only where its headroom study finds a one-step gain, "
+    "oracle or features, whose CI lies above 0 at some decision on paper-train). Members: "
+    "S = 3 metareasoners of the paper's configuration except the action space, one "
+    "meta-action per K of the UP ladder (--meta.rollout-length-actions direct), each "
+    "meta-trained for 500 meta-episodes at B = 10 on paper-train, meta-training seeds 1-3 "
+    "(one population training). P = paper-train, the probe's 32 seeds; T = paper-test "
+    "with the Table 1 studies' evaluation seeds, n = 100, paired with the paper-projection "
+    "study's schedule rows and with the paper-action population's rows on T; V = the "
+    "screen's 32 validation envs and seeds, scored last, if compute allows. Every member, "
+    "and their ensemble, is scored greedily from K = 0. Rows on T as in the population "
+    "rule: POPULATION (hierarchical CI, 10000 resamples), SELECTED (only once V is "
+    "scored) and ENSEMBLE; each against the best schedule on T (Acrobot INC-DEC, "
+    "MountainCar K=32), and each against the paper-action population's members of the "
+    "same seeds (1-3), paired run by run: member s minus paper-action member s; "
+    "POPULATION by the hierarchical bootstrap of those per-seed paired differences; "
+    "SELECTED minus the paper-action member of its seed; ENSEMBLE minus the mean of the "
+    "paper-action members 1-3, run by run. A row BEATS its comparison if the CI lies "
+    "above 0, LOSES to it if below 0, and is within noise otherwise.")
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """One population design: its members (study directories under the runs directory,
+    ``{env}`` filled in, with their meta-training seeds), the trainings it runs itself,
+    their meta options, the ensemble's row name, the rule, where its probes go and the
+    arm its rows are paired with by seed."""
+
+    name: str
+    directory: str  # the rule's record, T's probe (and the arm's own P and V), the report
+    members: tuple[tuple[str, tuple[int, ...]], ...]
+    trained_here: tuple[str, ...]
+    meta_options: tuple[str, ...] = ()
+    ensemble: str = ENSEMBLE
+    rule: str = RULE
+    own_home_probes: bool = False  # P and V in `directory` (else the screen's shared ones)
+    paired_with: str | None = None  # the arm whose same-seed members each row is paired with
+
+
+PAPER = Arm("paper", "population-{env}", tuple(MEMBERS.items()), (TRAINED_HERE,))
+DIRECT = Arm("direct", "population-{env}-direct",
+             (("population-{env}-direct/members-1-3", (1, 2, 3)),),
+             ("population-{env}-direct/members-1-3",),
+             meta_options=("--meta.rollout-length-actions", "direct"),
+             ensemble="direct-population-ensemble", rule=DIRECT_RULE,
+             own_home_probes=True, paired_with="paper")
+ARMS = {arm.name: arm for arm in (PAPER, DIRECT)}
+
 RUNS = "runs"
 
 
-def population_dir(env: str, runs: str = RUNS) -> str:
-    """``<runs>/population-<env>``: the rule's record, the paper-test probe, the report."""
-    return os.path.join(runs, f"population-{env}")
+def population_dir(env: str, runs: str = RUNS, arm: Arm = PAPER) -> str:
+    """``<runs>/population-<env>`` (the arm's directory): the rule's record, the
+    paper-test probe, the report."""
+    return os.path.join(runs, arm.directory.format(env=env))
 
 
-def member_dirs(env: str, runs: str = RUNS) -> list[str]:
+def member_dirs(env: str, runs: str = RUNS, arm: Arm = PAPER) -> list[str]:
     """The study directories of the members, in seed order."""
-    return [os.path.join(runs, d.format(env=env)) for d in MEMBERS]
+    return [os.path.join(runs, d.format(env=env)) for d, _ in arm.members]
 
 
-def member_rows(env: str) -> dict[int, str]:
+def member_rows(env: str, arm: Arm = PAPER) -> dict[int, str]:
     """``{seed: probe row}`` of every member (a population member's row names its seed)."""
     from experiments.study.stages import member_name
 
     rows = {}
-    for directory, seeds in MEMBERS.items():
+    for directory, seeds in arm.members:
         name = os.path.basename(directory.format(env=env))
         for seed in seeds:
             rows[seed] = f"META {name}/{member_name(seed)}" if len(seeds) > 1 \
@@ -105,85 +162,110 @@ def member_rows(env: str) -> dict[int, str]:
     return rows
 
 
-def test_probe_dir(env: str, runs: str = RUNS) -> str:
+def test_probe_dir(env: str, runs: str = RUNS, arm: Arm = PAPER) -> str:
     """T's probe: ``<runs>/population-<env>/paper-test``."""
-    return os.path.join(population_dir(env, runs), "paper-test")
+    return os.path.join(population_dir(env, runs, arm), "paper-test")
+
+
+def home_probe_dirs(env: str, runs: str = RUNS, arm: Arm = PAPER) -> tuple[str, str]:
+    """P's and V's probes: the screen's shared ones (``probe-<env>-paper-train``,
+    ``screen-<env>/validation``), or the arm's own under its directory."""
+    from experiments.screen import train_probe_dir, validation_probe_dir
+
+    if arm.own_home_probes:
+        return (os.path.join(population_dir(env, runs, arm), "paper-train"),
+                os.path.join(population_dir(env, runs, arm), "validation"))
+    return train_probe_dir(env, runs), validation_probe_dir(env, runs)
+
+
+def train_commands(env: str, runs: str = RUNS, arm: Arm = PAPER) -> list[list[str]]:
+    """The arm's own population trainings (the screen's base cell's command, with
+    ``--meta.population S --seed <first>`` and the arm's meta options)."""
+    seeds = dict(arm.members)
+    return [[sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
+             "--stage", "train", "--meta-episodes", str(META_EPISODES),
+             "--seed", str(seeds[d][0]), "--meta.population", str(len(seeds[d])),
+             *arm.meta_options, "--out", os.path.join(runs, d.format(env=env)),
+             "--no-progress"] for d in arm.trained_here]
 
 
 def train_command(env: str, runs: str = RUNS) -> list[str]:
-    """The population training of seeds 3-5 (the screen's base cell's command, with
-    ``--meta.population 3 --seed 3``)."""
-    return [sys.executable, "-m", "experiments.run", "--env", env, "--approaches", "META",
-            "--stage", "train", "--meta-episodes", str(META_EPISODES), "--seed", "3",
-            "--meta.population", "3", "--out", os.path.join(runs, TRAINED_HERE.format(env=env)),
-            "--no-progress"]
+    """The paper arm's population training of seeds 3-5."""
+    return train_commands(env, runs)[0]
 
 
-def probe_commands(env: str, runs: str = RUNS) -> list[list[str]]:
-    """The three probes (P, V, T) of every member and their ensemble."""
-    from experiments.screen import paper_study, train_probe_dir, validation_probe_dir
+def probe_commands(env: str, runs: str = RUNS, arm: Arm = PAPER) -> list[list[str]]:
+    """The three probes of every member and their ensemble: P, V, T (the paper arm);
+    P, T, V (an arm whose V is scored last, if compute allows)."""
+    from experiments.screen import paper_study
     from experiments.study.stages import EVAL_SEED_OFFSET
 
-    members = member_dirs(env, runs)
+    members = member_dirs(env, runs, arm)
+    train_dir, validation_dir = home_probe_dirs(env, runs, arm)
     common = [sys.executable, "-m", "tools.meta_probe", *members,
-              "--ensemble", ENSEMBLE, *members, "--no-progress"]
-    return [
-        [*common, "--env-preset", "paper-train", "--out", train_probe_dir(env, runs)],
-        [*common, "--env-preset", "paper-train", "--randomised",
+              "--ensemble", arm.ensemble, *members, "--no-progress"]
+    p = [*common, "--env-preset", "paper-train", "--out", train_dir]
+    v = [*common, "--env-preset", "paper-train", "--randomised",
          "--seed", str(probe.VALIDATION_SEED), "--params-seed",
-         str(probe.VALIDATION_PARAMS_SEED), "--out", validation_probe_dir(env, runs)],
-        [*common, "--env-preset", "paper-test", "--seed", str(0 + EVAL_SEED_OFFSET),
+         str(probe.VALIDATION_PARAMS_SEED), "--out", validation_dir]
+    t = [*common, "--env-preset", "paper-test", "--seed", str(0 + EVAL_SEED_OFFSET),
          "--batch-size", "50", "--runs", "100", "--baselines", *SCHEDULES,
-         "--reuse-rows", paper_study(env, runs), "--out", test_probe_dir(env, runs)],
-    ]
+         "--reuse-rows", paper_study(env, runs), "--out", test_probe_dir(env, runs, arm)]
+    return [p, t, v] if arm.own_home_probes else [p, v, t]
 
 
-def prepare(env: str, runs: str = RUNS) -> dict:
+def prepare(env: str, runs: str = RUNS, arm: Arm = PAPER) -> dict:
     """Record the population study in ``<runs>/population-<env>/config.json`` (the rule,
     the members, the probes, the best schedule) if new; the record."""
     from experiments.study import checkpoint
     from experiments.study.resume import git_commit, utc_now
 
-    path = os.path.join(population_dir(env, runs), "config.json")
+    path = os.path.join(population_dir(env, runs, arm), "config.json")
     if os.path.exists(path):
         with open(path) as f:
             return json.load(f)
+    arm_fields = {} if arm is PAPER else {
+        "arm": arm.name, "meta_options": list(arm.meta_options),
+        "paired_with": arm.paired_with}
     record = {
         "population": {"env": env, "meta_episodes": META_EPISODES,
-                       "members": {d.format(env=env): list(s) for d, s in MEMBERS.items()},
-                       "ensemble_row": f"META {ENSEMBLE}",
+                       "members": {d.format(env=env): list(s) for d, s in arm.members},
+                       "ensemble_row": f"META {arm.ensemble}",
                        "best_schedule_on_paper_test": BEST_SCHEDULE[env],
-                       "resamples": RESAMPLES},
-        "rule": RULE,
-        "commands": [" ".join(c[1:]) for c in [train_command(env, runs),
-                                                *probe_commands(env, runs)]],
+                       "resamples": RESAMPLES, **arm_fields},
+        "rule": arm.rule,
+        "commands": [" ".join(c[1:]) for c in [*train_commands(env, runs, arm),
+                                                *probe_commands(env, runs, arm)]],
         "git_commit": git_commit(), "created": utc_now(),
     }
-    os.makedirs(population_dir(env, runs), exist_ok=True)
+    os.makedirs(population_dir(env, runs, arm), exist_ok=True)
     checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
     return record
 
 
-def selected_member(env: str, validation_scores: dict) -> int | None:
+def selected_member(env: str, validation_scores: dict, arm: Arm = PAPER) -> int | None:
     """SELECTED: the seed of the member with the highest mean on V (ties: the lowest
     seed); None while a member's V row is missing."""
-    rows = member_rows(env)
+    rows = member_rows(env, arm)
     if not all(row in validation_scores for row in rows.values()):
         return None
     return max(sorted(rows), key=lambda s: (validation_scores[rows[s]].mean(), -s))
 
 
 def summary(env: str, test_scores: dict, validation_scores: dict,
-            train_scores: dict | None = None) -> dict:
+            train_scores: dict | None = None, arm: Arm = PAPER,
+            paired_scores: dict | None = None) -> dict:
     """The rule applied to T's scores (and V's for the selection): every member's row,
     POPULATION, SELECTED and ENSEMBLE, each with its difference to the best schedule and
     the verdict; None for what is not scored yet. Each member's and the ensemble's mean
     on P and V ride along (``home``: {"P", "V"}, None where not scored), as context:
-    the rule judges on T alone."""
+    the rule judges on T alone. An arm paired with another (``arm.paired_with``) adds
+    ``versus``: each row against that arm's members of the same seeds on T
+    (``paired_scores``, that arm's T scores), as its rule says."""
     from experiments.study.report import (hierarchical_bootstrap, mean_se, member_effect,
                                           members_t_interval, paired_difference)
 
-    rows, best = member_rows(env), BEST_SCHEDULE[env]
+    rows, best = member_rows(env, arm), BEST_SCHEDULE[env]
     baseline = test_scores.get(best)
     verdict = lambda ci: "beats" if ci[0] > 0 else "loses" if ci[1] < 0 else "within noise"
     out = {"best_schedule": best, "members": {}, "population": None, "selected": None,
@@ -216,12 +298,12 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
         name: member_effect(np.stack([scores[rows[s]] for s in sorted(rows)]))
         for name, scores in (("P", train_scores), ("V", validation_scores))
         if all(row in scores for row in rows.values())}
-    seed = selected_member(env, validation_scores)
+    seed = selected_member(env, validation_scores, arm)
     if seed is not None and seed in out["members"]:
         chosen = out["members"][seed]
         out["selected"] = {"seed": seed, **chosen,  # its V score: home["V"]
                            "verdict": verdict(chosen["minus_best_schedule"]["ci95"])}
-    ensemble = f"META {ENSEMBLE}"
+    ensemble = f"META {arm.ensemble}"
     if ensemble in test_scores:
         d = paired_difference(test_scores[ensemble], baseline)
         out["ensemble"] = {"score": mean_se(test_scores[ensemble]), "minus_best_schedule": d,
@@ -229,6 +311,40 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
         if len(out["members"]) == len(rows):  # beyond the rule: vs its members, run by run
             out["ensemble"]["minus_members_mean"] = paired_difference(
                 test_scores[ensemble], scores.mean(axis=0))
+    if arm.paired_with is not None:
+        out["versus"] = versus(env, test_scores, paired_scores or {}, arm, out)
+    return out
+
+
+def versus(env: str, test_scores: dict, other_scores: dict, arm: Arm, result: dict) -> dict:
+    """An arm's rows on T against the members of the same seeds of ``arm.paired_with``
+    (their T scores ``other_scores``), run by run: per member, POPULATION (the
+    hierarchical bootstrap of the per-seed paired differences), SELECTED (minus the
+    other arm's member of its seed) and ENSEMBLE (minus the mean of the other arm's
+    members of these seeds); each with its verdict, None where not scored."""
+    from experiments.study.report import hierarchical_bootstrap, paired_difference
+
+    verdict = lambda ci: "beats" if ci[0] > 0 else "loses" if ci[1] < 0 else "within noise"
+    rows, others = member_rows(env, arm), member_rows(env, ARMS[arm.paired_with])
+    pairs = {s: (rows[s], others[s]) for s in sorted(rows)
+             if s in others and rows[s] in test_scores and others[s] in other_scores}
+    out = {"arm": arm.paired_with, "members": {}, "population": None, "selected": None,
+           "ensemble": None}
+    for s, (row, other) in pairs.items():
+        d = paired_difference(test_scores[row], other_scores[other])
+        out["members"][s] = {"against": other, **d, "verdict": verdict(d["ci95"])}
+    if len(pairs) == len(rows):
+        diffs = np.stack([test_scores[r] - other_scores[o] for r, o in pairs.values()])
+        d = hierarchical_bootstrap(diffs, resamples=RESAMPLES)
+        out["population"] = {**d, "verdict": verdict(d["ci95"])}
+        ensemble = f"META {arm.ensemble}"
+        if ensemble in test_scores:
+            mean = np.mean([other_scores[o] for _, o in pairs.values()], axis=0)
+            d = paired_difference(test_scores[ensemble], mean)
+            out["ensemble"] = {**d, "verdict": verdict(d["ci95"])}
+    chosen = result.get("selected")
+    if chosen is not None and chosen["seed"] in out["members"]:
+        out["selected"] = {"seed": chosen["seed"], **out["members"][chosen["seed"]]}
     return out
 
 
@@ -237,21 +353,25 @@ def _scores(probe_dir: str) -> dict:
     return reported[0] if reported else {}
 
 
-def report(env: str, runs: str = RUNS) -> str:
-    """``results.md`` / ``results.json`` in ``<runs>/population-<env>`` from the probes'
-    reports; the markdown."""
+def report(env: str, runs: str = RUNS, arm: Arm = PAPER) -> str:
+    """``results.md`` / ``results.json`` in ``<runs>/population-<env>`` (the arm's
+    directory) from the probes' reports; the markdown."""
     from experiments.study import checkpoint
-    from experiments.screen import paper_study, train_probe_dir, validation_probe_dir
+    from experiments.screen import paper_study
 
-    record = prepare(env, runs)
-    result = summary(env, _scores(test_probe_dir(env, runs)),
-                     _scores(validation_probe_dir(env, runs)),
-                     _scores(train_probe_dir(env, runs)))
+    record = prepare(env, runs, arm)
+    train_dir, validation_dir = home_probe_dirs(env, runs, arm)
+    paired = (_scores(test_probe_dir(env, runs, ARMS[arm.paired_with]))
+              if arm.paired_with else None)
+    result = summary(env, _scores(test_probe_dir(env, runs, arm)), _scores(validation_dir),
+                     _scores(train_dir), arm, paired)
     paper = _paper_meta(paper_study(env, runs))
     fmt = lambda d: (f"{d['mean']:+.1f} ± {d['se']:.1f} "
                      f"[{d['ci95'][0]:+.1f}, {d['ci95'][1]:+.1f}]")
     score = lambda m: f"{m[0]:.1f} ± {m[1]:.1f}"
-    lines = [f"# Population of metareasoners: {env}", "", f"Recorded {record['created']} at "
+    title = "" if arm is PAPER else f" ({arm.name} arm)"
+    lines = [f"# Population of metareasoners: {env}{title}", "",
+             f"Recorded {record['created']} at "
              f"commit {record['git_commit']}. The rule, as recorded then:", "",
              f"> {record['rule']}", "",
              f"On paper-test (T, n = 100, the Table 1 evaluation seeds); best schedule "
@@ -298,14 +418,32 @@ def report(env: str, runs: str = RUNS) -> str:
     if result["ensemble"] and "minus_members_mean" in result["ensemble"]:
         lines.append("The ensemble minus the members' mean on T, run by run: "
                      f"{fmt(result['ensemble']['minus_members_mean'])}.")
+    if "versus" in result:
+        lines += _versus_lines(result["versus"], fmt)
     lines += ["", "Not scored yet: " + (", ".join(
         n for n in ("population", "selected", "ensemble") if not result[n]) or "nothing") + "."]
     text = "\n".join(lines) + "\n"
-    checkpoint.atomic_write_text(os.path.join(population_dir(env, runs), "results.md"), text)
-    checkpoint.atomic_write_text(os.path.join(population_dir(env, runs), "results.json"),
+    directory = population_dir(env, runs, arm)
+    checkpoint.atomic_write_text(os.path.join(directory, "results.md"), text)
+    checkpoint.atomic_write_text(os.path.join(directory, "results.json"),
                                  json.dumps({**record, "result": result,
                                              "paper_meta_on_test": paper}, indent=2))
     return text
+
+
+def _versus_lines(versus: dict, fmt) -> list[str]:
+    lines = ["", f"Against the {versus['arm']}-action members of the same seeds on T, "
+             "paired run by run:", "", "| row | minus the same seeds' members | verdict |",
+             "|---|---|---|"]
+    for seed, m in versus["members"].items():
+        lines.append(f"| member seed {seed} (vs `{m['against']}`) | {fmt(m)} | "
+                     f"{m['verdict']} |")
+    for name, label in (("population", "**population** (hierarchical CI)"),
+                        ("selected", "**selected**"),
+                        ("ensemble", "**ensemble** (vs the members' mean)")):
+        if versus[name]:
+            lines.append(f"| {label} | {fmt(versus[name])} | {versus[name]['verdict']} |")
+    return lines
 
 
 def is_population_study(directory: str) -> bool:
@@ -333,34 +471,34 @@ def table_rows(directory: str, baseline: str, members: bool = False) -> dict:
     the rows are POPULATION (hierarchical CI), SELECTED and ENSEMBLE as far as they are
     scored, and with ``members`` one row per member after them. ValueError if T has no
     member or no ``baseline`` row yet."""
-    from experiments.study.report import (hierarchical_bootstrap, mean_se, member_effect,
-                                          members_t_interval, paired_difference)
-    from experiments.screen import validation_probe_dir
+    from experiments.study.report import hierarchical_bootstrap, mean_se, paired_difference
 
     with open(os.path.join(directory, "config.json")) as f:
         record = json.load(f)
     env, runs = record["population"]["env"], os.path.dirname(os.path.normpath(directory))
-    test = _scores(test_probe_dir(env, runs))
-    rows = member_rows(env)
+    arm = ARMS[record["population"].get("arm", "paper")]
+    test = _scores(test_probe_dir(env, runs, arm))
+    rows = member_rows(env, arm)
     if baseline not in test:
-        raise ValueError(f"{test_probe_dir(env, runs)} has no {baseline} row yet")
+        raise ValueError(f"{test_probe_dir(env, runs, arm)} has no {baseline} row yet")
     scored = {seed: row for seed, row in rows.items() if row in test}
     if not scored:
-        raise ValueError(f"{test_probe_dir(env, runs)} has no member scored yet")
+        raise ValueError(f"{test_probe_dir(env, runs, arm)} has no member scored yet")
     base = test[baseline]
+    tag = "" if arm is PAPER else f"{arm.name}-K "  # the arm in every label but the paper's
     out = []
     if len(scored) == len(rows):
         stacked = np.stack([test[rows[s]] for s in sorted(rows)])
-        out.append({"label": f"population of {len(rows)} (mean of members)",
+        out.append({"label": f"{tag}population of {len(rows)} (mean of members)",
                     "interval": "hierarchical", "n": stacked.shape[1],
                     "score": hierarchical_bootstrap(stacked, resamples=RESAMPLES),
                     "against": hierarchical_bootstrap(stacked, base, resamples=RESAMPLES)})
-    seed = selected_member(env, _scores(validation_probe_dir(env, runs)))
-    named = [(f"selected (seed {seed}, best on V)", rows[seed])] if seed in scored else []
-    ensemble = f"META {ENSEMBLE}"
-    named += [(f"ensemble of {len(rows)}", ensemble)] if ensemble in test else []
+    seed = selected_member(env, _scores(home_probe_dirs(env, runs, arm)[1]), arm)
+    named = [(f"{tag}selected (seed {seed}, best on V)", rows[seed])] if seed in scored else []
+    ensemble = f"META {arm.ensemble}"
+    named += [(f"{tag}ensemble of {len(rows)}", ensemble)] if ensemble in test else []
     if members:
-        named += [(f"member seed {s}", rows[s]) for s in sorted(scored)]
+        named += [(f"{tag}member seed {s}", rows[s]) for s in sorted(scored)]
     for label, row in named:
         mean, se = mean_se(test[row])
         out.append({"label": label, "interval": "runs", "n": len(test[row]),
@@ -386,24 +524,24 @@ def _placed(value: float, spread: dict) -> str:
     return "within the members' range"
 
 
-def status(env: str, runs: str = RUNS) -> str:
+def status(env: str, runs: str = RUNS, arm: Arm = PAPER) -> str:
     """How far the population study is, read-only: each member's meta-training and
     each probe's member rows."""
-    from experiments.screen import train_probe_dir, validation_probe_dir
     from experiments.study.stages import status as study_status
 
-    lines = [f"{population_dir(env, runs)}: {env} population"]
-    for directory in member_dirs(env, runs):
+    title = "population" if arm is PAPER else f"population ({arm.name} arm)"
+    lines = [f"{population_dir(env, runs, arm)}: {env} {title}"]
+    for directory in member_dirs(env, runs, arm):
         if not os.path.exists(os.path.join(directory, "config.json")):
             lines.append(f"{directory}: not started")
             continue
         train = [line for line in study_status(directory).splitlines()[1:]
                  if not line.startswith(("evaluate ", "report:"))]
         lines += [f"{directory}: {train[0]}", *train[1:]]
-    wanted = [*member_rows(env).values(), f"META {ENSEMBLE}"]
-    for name, directory in (("P", train_probe_dir(env, runs)),
-                            ("V", validation_probe_dir(env, runs)),
-                            ("T", test_probe_dir(env, runs))):
+    wanted = [*member_rows(env, arm).values(), f"META {arm.ensemble}"]
+    train_dir, validation_dir = home_probe_dirs(env, runs, arm)
+    for name, directory in (("P", train_dir), ("V", validation_dir),
+                            ("T", test_probe_dir(env, runs, arm))):
         scores = _scores(directory)
         done = [r for r in wanted if r in scores]
         lines.append(f"probe {name} ({directory}): {len(done)}/{len(wanted)} rows")
@@ -411,21 +549,30 @@ def status(env: str, runs: str = RUNS) -> str:
 
 
 def main(argv=None) -> int:
-    """The CLI: record the rule, train the new members, run the three probes, report."""
-    from experiments.study.cli import orchestrator_main, run_command
+    """The CLI: record the rule, train the new members, run the three probes, report
+    (``--arm``: which design)."""
+    from experiments.study.cli import orchestrator_parser, run_command, run_stages
 
-    def stages(args):
-        env, runs = args.env, args.runs_dir
+    parser = orchestrator_parser("python -m experiments.population", __doc__, "results.md")
+    parser.add_argument("--arm", choices=list(ARMS), default="paper",
+                        help="paper: the paper's UP/DOWN/NOOP (5 members); direct: one "
+                        "meta-action per K of the ladder (3 members, paired with paper's)")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    env, runs, arm = args.env, args.runs_dir, ARMS[args.arm]
+    if args.stage == "status":
+        print(status(env, runs, arm))
+        return 0
+
+    def stages():
         if not args.dry_run:
-            prepare(env, runs)
+            prepare(env, runs, arm)
         if args.stage == "all":
-            for command in [train_command(env, runs), *probe_commands(env, runs)]:
+            for command in [*train_commands(env, runs, arm), *probe_commands(env, runs, arm)]:
                 run_command(command, args.dry_run)
         if not args.dry_run:
-            print(report(env, runs), end="")
+            print(report(env, runs, arm), end="")
 
-    return orchestrator_main("python -m experiments.population", __doc__, "results.md",
-                             argv, status, stages)
+    return run_stages(stages)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ and the sweep of what the paper's meta-DQN finds in it.
     python -m experiments.testbed knobs --out runs/testbed/knobs     # unidentified knobs
     python -m experiments.testbed screen --out runs/testbed/screen   # design choices
     python -m experiments.testbed confirm --out runs/testbed/screen  # the chosen one
+    python -m experiments.testbed points --out runs/testbed/screen   # its cells in points
 
 **Calibration** (`calibrate`), from a study's committed runs (default the Acrobot
 projecting study, ``runs/acrobot-paper-projection``), on its six schedule rows:
@@ -576,6 +577,36 @@ def verdict(record: dict) -> dict:
     return {"budget": CHOSEN_BUDGET, "helps": helps, "closes": closes, "confirm": best}
 
 
+def screen_points(record: dict) -> str:
+    """A screen's cells in points of final score (markdown): per budget each cell's mean
+    minus the best schedule's on the same runs, and its paired difference to the paper
+    cell, with 95% CIs over meta-seeds; beside them the optima. Shares of the gap say
+    nothing where the gap is <= 0 (the paper's ladder cannot beat the best schedule,
+    MountainCar's calibration): points always do."""
+    ref = record["on_these_runs"]
+    best = ref["best_schedule"]
+    fmt = lambda m: f"{m['mean']:+.1f} [{m['ci95'][0]:+.1f}, {m['ci95'][1]:+.1f}]"
+    lines = [f"# The screen of `{record['calibration']}` in points", "",
+             f"{record['meta_seeds']} meta-seeds a cell (seeds {record['seed']} + s), "
+             f"{record['eval_runs']} evaluation runs; best schedule "
+             f"{record['answers']['best_schedule']} {best:.1f} on them; the paper "
+             f"actions' optimum {ref['optimum'] - best:+.1f} against it"
+             + (f", the direct choice's {ref['optimum_direct'] - best:+.1f}"
+                if "optimum_direct" in ref else "") + ". Written by `python -m "
+             "experiments.testbed points`.", "",
+             "| cell | budget | minus the best schedule | minus the paper cell (paired) |",
+             "|---|---|---|---|"]
+    paper = np.asarray(record["cells"]["paper"]["scores"], np.float64)
+    for cell, result in record["cells"].items():
+        scores = np.asarray(result["scores"], np.float64)
+        for i, budget in enumerate(record["budgets"]):
+            paired = ("" if cell == "paper" or scores.shape != paper.shape
+                      else fmt(_mean_ci(scores[i] - paper[i])))
+            lines.append(f"| {cell} | {budget} | {fmt(_mean_ci(scores[i] - best))} | "
+                         f"{paired} |")
+    return "\n".join(lines) + "\n"
+
+
 FIGURE = os.path.join("docs", "figures", "testbed_sweep.png")
 
 
@@ -622,15 +653,15 @@ def figure(records, path: str = FIGURE) -> str:
 
 
 def main(argv=None) -> int:
-    """The CLI: ``calibrate``, ``sweep``, ``figure``, ``knobs``, ``screen`` or
-    ``confirm``."""
+    """The CLI: ``calibrate``, ``sweep``, ``figure``, ``knobs``, ``screen``, ``confirm``
+    or ``points``."""
     from experiments.study import checkpoint
     from experiments.study.cli import run_stages
 
     parser = argparse.ArgumentParser(prog="python -m experiments.testbed",
                                      description=__doc__.split("\n\n")[0])
     parser.add_argument("stage", choices=("calibrate", "sweep", "figure", "knobs", "screen",
-                                          "confirm"),
+                                          "confirm", "points"),
                         help="confirm: the screen's chosen cell on fresh seeds (its rule)")
     parser.add_argument("--study", default=STUDY, help="the study to calibrate to")
     parser.add_argument("--out", default=OUT, help="directory of calibration.json / sweep.json")
@@ -676,6 +707,11 @@ def main(argv=None) -> int:
             print(f"wrote {figure(records, args.figure)}")
         elif args.stage == "knobs":
             knob_sweep(args.calibration, args.out, args.meta_seeds, KNOBS, args.eval_runs)
+        elif args.stage == "points":  # a screen's cells in points: out/screen/points.md
+            with open(os.path.join(args.out, "screen.json")) as f:
+                text = screen_points(json.load(f))
+            checkpoint.atomic_write_text(os.path.join(args.out, "points.md"), text)
+            print(text, end="")
         elif args.stage == "screen":
             record = screen(args.calibration, args.out, args.meta_seeds, args.cells,
                             args.eval_runs)

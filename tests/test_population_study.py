@@ -217,3 +217,54 @@ def test_table_1_tools_read_a_population_study(tmp_path):
     _probe(population.test_probe_dir(env, runs), test)
     with pytest.raises(ValueError, match="no K=0 row yet"):
         results_figure.differences([directory])
+
+
+def test_the_direct_arm_pairs_each_row_with_the_paper_members_of_its_seeds(tmp_path):
+    """``--arm direct``: 3 members of one direct-K training with their own probes; on T
+    each row against the best schedule and against the paper-action members of seeds
+    1-3, run by run (closed form: offsets without noise give SE 0), and the Table 1
+    tools name the arm."""
+    from tools import results_table
+
+    env, runs, arm = "mountaincar", str(tmp_path), population.DIRECT
+    rng = np.random.default_rng(5)
+    schedule = rng.normal(-180.0, 25.0, 100)
+    paper_rows = population.member_rows(env)
+    paper = {row: schedule - 4.0 + rng.normal(0.0, 5.0, 100)
+             for row in paper_rows.values()}
+    _probe(population.test_probe_dir(env, runs), {**paper, "K=32": schedule})
+    rows = population.member_rows(env, arm)
+    assert rows == {s: f"META members-1-3/seed-{s}" for s in (1, 2, 3)}
+    test = {row: paper[paper_rows[s]] + 2.0 * s for s, row in rows.items()}
+    test.update({"K=32": schedule, "META direct-population-ensemble": schedule + 1.0})
+    _probe(population.test_probe_dir(env, runs, arm), test)
+    assert population.test_probe_dir(env, runs, arm).endswith(
+        "population-mountaincar-direct/paper-test")
+    text = population.report(env, runs, arm)
+    with open(os.path.join(population.population_dir(env, runs, arm), "results.json")) as f:
+        result = json.load(f)
+    assert result["rule"] == population.DIRECT_RULE
+    assert result["population"]["arm"] == "direct"
+    versus = result["result"]["versus"]
+    for s in (1, 2, 3):
+        assert versus["members"][str(s)]["mean"] == pytest.approx(2.0 * s)
+        assert versus["members"][str(s)]["verdict"] == "beats"
+    assert versus["population"]["mean"] == pytest.approx(4.0)
+    assert versus["population"]["ci95"][0] >= 2.0 - 1e-9  # only the seeds' spread
+    ensemble_gap = schedule + 1.0 - np.mean([paper[paper_rows[s]] for s in (1, 2, 3)], axis=0)
+    assert versus["ensemble"]["mean"] == pytest.approx(ensemble_gap.mean())
+    assert versus["selected"] is None  # V not scored: no selection
+    assert "# Population of metareasoners: mountaincar (direct arm)" in text
+    assert "| member seed 2 (vs `META members-3-5/seed-2`)" not in text
+    assert "| member seed 2 (vs `META base-seed2`) | +4.0 ± 0.0" in text
+    directory = population.population_dir(env, runs, arm)
+    lines = [line for line in results_table.table([directory]).splitlines()
+             if line.startswith("| MountainCar")]
+    assert lines[0].startswith("| MountainCar, ours, META direct-K population of 3")
+    train, p, t, v = [*population.train_commands(env, "runs", arm),
+                      *population.probe_commands(env, "runs", arm)]
+    assert train[train.index("--meta.rollout-length-actions") + 1] == "direct"
+    assert train[train.index("--seed") + 1] == "1"
+    assert train[train.index("--meta.population") + 1] == "3"
+    assert t[t.index("--seed") + 1] == "1000003" and "--randomised" in v
+    assert p[p.index("--out") + 1] == "runs/population-mountaincar-direct/paper-train"

@@ -338,3 +338,20 @@ def test_the_error_feature_gain_against_its_limits_and_a_simulation():
     assert gains[2] == pytest.approx(simulated.mean(), abs=4 * simulated.std() / np.sqrt(q.size))
     with pytest.raises(ValueError, match="lack the schedule's K"):
         tb.error_feature_gain(config, params, ks, 4, (0, 32))
+
+
+def test_screen_points_in_closed_form():
+    """`experiments.testbed.screen_points`: a cell's points against the best schedule
+    and, paired by meta-seed, against the paper cell (constant offsets: CIs of width 0)."""
+    from experiments import testbed as et
+
+    record = {"calibration": "c.json", "meta_seeds": 3, "seed": 7, "eval_runs": 10,
+              "budgets": [500, 2000], "answers": {"best_schedule": "DEC"},
+              "on_these_runs": {"best_schedule": -180.0, "optimum": -184.0,
+                                "optimum_direct": -178.0},
+              "cells": {"paper": {"scores": [[-190.0, -188.0, -186.0]] * 2},
+                        "direct-K": {"scores": [[-185.0, -183.0, -181.0]] * 2}}}
+    text = et.screen_points(record)
+    assert "optimum -4.0 against it, the direct choice's +2.0" in text
+    assert "| paper | 500 | -8.0 [" in text
+    assert "| direct-K | 2000 | -3.0 [" in text and "| +5.0 [+5.0, +5.0] |" in text

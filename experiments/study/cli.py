@@ -273,7 +273,7 @@ def orchestrator_parser(prog: str, doc: str, written: str):
 
 
 def orchestrator_main(prog: str, doc: str, written: str, argv, status, stages) -> int:
-    """The whole CLI of an orchestrator (the screen, the population study): parse
+    """The whole CLI of an orchestrator (the screen): parse
     `orchestrator_parser`'s arguments; ``--stage status`` prints ``status(env, runs_dir)``;
     otherwise ``stages(args)`` runs under `run_stages` (its exit status)."""
     import sys
