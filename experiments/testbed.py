@@ -128,6 +128,7 @@ def _schedule_gains(config, params) -> dict:
 # send the free fit to a degenerate line, curvature -> 0 with centers in the thousands
 # and base_gain absorbing the rest.
 FIT_BOUNDS = ([np.log(1e-3), -15.0, 0.0, -15.0], [np.log(10.0), 15.0, 5.0, 15.0])
+FREE_FIT_EVALUATIONS = 100
 
 
 def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
@@ -151,17 +152,19 @@ def fit_effects(config: tb.TestbedConfig, moments: dict, base: tb.TestbedParams,
         gains = _schedule_gains(config, shaped(x))
         return np.array([gains[r] - gains["K=0"] for r in SCHEDULE_ROWS[1:]]) - target
 
-    def fitted(**bounds):
+    def fitted(**options):
         best = None
         for start in ([0.0, 0.0, 0.5, 0.0], [1.0, 1.0, 0.5, 1.0], [-1.0, 2.0, 0.2, -1.0]):
-            found = least_squares(residual, start, **bounds)
+            found = least_squares(residual, start, **options)
             if best is None or found.cost < best.cost:
                 best = found
         return best
 
-    best = fitted()
+    # The free fit converges in ~20 evaluations where the shape is identified (Acrobot);
+    # one still going after FREE_FIT_EVALUATIONS is sliding down the degenerate line.
+    best = fitted(max_nfev=FREE_FIT_EVALUATIONS)
     low, high = FIT_BOUNDS
-    if np.any(best.x < low) or np.any(best.x > high):  # a degenerate line: refit in the box
+    if best.status == 0 or np.any(best.x < low) or np.any(best.x > high):
         best = fitted(bounds=FIT_BOUNDS)
     params = shaped(best.x)
     k0 = _schedule_gains(config, params)["K=0"]

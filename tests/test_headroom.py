@@ -322,9 +322,11 @@ def test_the_calibration_cli_and_the_figure_read_committed_pilots(tmp_path):
     out = str(tmp_path / "fit")
     assert calibrate.main(["--headroom", pilot, "--study", os.path.join(
         REPO, "runs", "mountaincar-paper-projection"), "--population", os.path.join(
-        REPO, "runs", "population-mountaincar"), "--out", out, "--no-predict"]) == 0
+        REPO, "runs", "population-mountaincar"), "--out", out, "--no-predict",
+        "--center-steps", "0", "1", "2"]) == 0
     record = json.load(open(os.path.join(out, "calibration.json")))
     assert record["decisions"] == ["6"] and record["predictions"] == {}
+    assert [p["center_step"] for p in record["center_step_profile"]] == [0.0, 1.0, 2.0]
     assert record["config"]["num_phases"] == 15  # the study's shape, not Acrobot's
     text = open(os.path.join(out, "prediction.md")).read()
     assert "| 6 |" in text and "population -4.1" in text

@@ -192,9 +192,10 @@ def _jsonable_profile(profile):
 
 
 def calibrate(headroom_dir: str, study_dir: str, out: str, population_dir: str | None = None,
-              predict_meta: bool = True) -> dict:
-    """The calibration of `CALIBRATION_RULE` and its prediction, written to
-    ``out``/calibration.json (atomically, after each training) and returned."""
+              predict_meta: bool = True, center_steps=CENTER_STEPS) -> dict:
+    """The calibration of `CALIBRATION_RULE` (``center_steps``: its grid) and its
+    prediction, written to ``out``/calibration.json (atomically, after each training)
+    and returned."""
     from experiments import testbed as et
     from experiments.study import checkpoint
 
@@ -204,12 +205,13 @@ def calibrate(headroom_dir: str, study_dir: str, out: str, population_dir: str |
     from rlmeta import testbed as tb
 
     base_params = tb.TestbedParams(**base["params"])
-    steps = fit_center_step(config, base["moments"], base_params, reported)
+    steps = fit_center_step(config, base["moments"], base_params, reported, center_steps)
     reveal = fit_reveal_noise(config, steps["params"], reported)
     params = steps["params"].replace(reveal_noise=reveal["point"])
     path = os.path.join(out, "calibration.json")
     header = {"headroom": headroom_dir, "study": study_dir,
-              "decisions": sorted(reported["decisions"], key=int)}
+              "decisions": sorted(reported["decisions"], key=int),
+              "center_steps": [float(c) for c in center_steps]}
     record = {**header, "rule": CALIBRATION_RULE, "config": dataclasses.asdict(config),
               "base_calibration": {k: base[k] for k in ("noise", "params", "fit_residuals")},
               "center_step": {k: v for k, v in steps.items() if k not in ("params", "profile")},
@@ -327,11 +329,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="where calibration.json and prediction.md go")
     ap.add_argument("--no-predict", action="store_true",
                     help="the fit only: no metareasoner is trained")
+    ap.add_argument("--center-steps", type=float, nargs="+", default=list(CENTER_STEPS),
+                    help="the center_step grid (default 0 to 5, 0.1 apart: the rule's)")
     args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if any(c < 0 for c in args.center_steps):
+        ap.error("--center-steps must be >= 0")
 
     def stages():
         record = calibrate(args.headroom, args.study, args.out, args.population,
-                           predict_meta=not args.no_predict)
+                           predict_meta=not args.no_predict,
+                           center_steps=sorted(set(args.center_steps)))
         record["_measured"] = _measured_cells(measured(args.headroom))
         text = markdown(record)
         checkpoint.atomic_write_text(os.path.join(args.out, "prediction.md"), text)
