@@ -243,6 +243,11 @@ def prepare(env: str, runs: str = RUNS, arm: Arm = PAPER) -> dict:
     return record
 
 
+def _verdict(ci) -> str:
+    """A row's verdict by its CI against 0 (the rules' BEATS / within noise / LOSES)."""
+    return "beats" if ci[0] > 0 else "loses" if ci[1] < 0 else "within noise"
+
+
 def selected_member(env: str, validation_scores: dict, arm: Arm = PAPER) -> int | None:
     """SELECTED: the seed of the member with the highest mean on V (ties: the lowest
     seed); None while a member's V row is missing."""
@@ -267,7 +272,6 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
 
     rows, best = member_rows(env, arm), BEST_SCHEDULE[env]
     baseline = test_scores.get(best)
-    verdict = lambda ci: "beats" if ci[0] > 0 else "loses" if ci[1] < 0 else "within noise"
     out = {"best_schedule": best, "members": {}, "population": None, "selected": None,
            "ensemble": None}
     if baseline is None:
@@ -287,7 +291,7 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
         d = hierarchical_bootstrap(scores, baseline, resamples=RESAMPLES)
         means = scores.mean(axis=1)
         out["population"] = {"score": level, "minus_best_schedule": d,
-                             "verdict": verdict(d["ci95"]),
+                             "verdict": _verdict(d["ci95"]),
                              "spread": {"sd": float(means.std(ddof=1)),
                                         "min": float(means.min()), "max": float(means.max())},
                              # beyond the rule (descriptive): is the spread the meta-seed?
@@ -302,12 +306,12 @@ def summary(env: str, test_scores: dict, validation_scores: dict,
     if seed is not None and seed in out["members"]:
         chosen = out["members"][seed]
         out["selected"] = {"seed": seed, **chosen,  # its V score: home["V"]
-                           "verdict": verdict(chosen["minus_best_schedule"]["ci95"])}
+                           "verdict": _verdict(chosen["minus_best_schedule"]["ci95"])}
     ensemble = f"META {arm.ensemble}"
     if ensemble in test_scores:
         d = paired_difference(test_scores[ensemble], baseline)
         out["ensemble"] = {"score": mean_se(test_scores[ensemble]), "minus_best_schedule": d,
-                           "verdict": verdict(d["ci95"]), "home": home(ensemble)}
+                           "verdict": _verdict(d["ci95"]), "home": home(ensemble)}
         if len(out["members"]) == len(rows):  # beyond the rule: vs its members, run by run
             out["ensemble"]["minus_members_mean"] = paired_difference(
                 test_scores[ensemble], scores.mean(axis=0))
@@ -324,7 +328,6 @@ def versus(env: str, test_scores: dict, other_scores: dict, arm: Arm, result: di
     members of these seeds); each with its verdict, None where not scored."""
     from experiments.study.report import hierarchical_bootstrap, paired_difference
 
-    verdict = lambda ci: "beats" if ci[0] > 0 else "loses" if ci[1] < 0 else "within noise"
     rows, others = member_rows(env, arm), member_rows(env, ARMS[arm.paired_with])
     pairs = {s: (rows[s], others[s]) for s in sorted(rows)
              if s in others and rows[s] in test_scores and others[s] in other_scores}
@@ -332,16 +335,16 @@ def versus(env: str, test_scores: dict, other_scores: dict, arm: Arm, result: di
            "ensemble": None}
     for s, (row, other) in pairs.items():
         d = paired_difference(test_scores[row], other_scores[other])
-        out["members"][s] = {"against": other, **d, "verdict": verdict(d["ci95"])}
+        out["members"][s] = {"against": other, **d, "verdict": _verdict(d["ci95"])}
     if len(pairs) == len(rows):
         diffs = np.stack([test_scores[r] - other_scores[o] for r, o in pairs.values()])
         d = hierarchical_bootstrap(diffs, resamples=RESAMPLES)
-        out["population"] = {**d, "verdict": verdict(d["ci95"])}
+        out["population"] = {**d, "verdict": _verdict(d["ci95"])}
         ensemble = f"META {arm.ensemble}"
         if ensemble in test_scores:
             mean = np.mean([other_scores[o] for _, o in pairs.values()], axis=0)
             d = paired_difference(test_scores[ensemble], mean)
-            out["ensemble"] = {**d, "verdict": verdict(d["ci95"])}
+            out["ensemble"] = {**d, "verdict": _verdict(d["ci95"])}
     chosen = result.get("selected")
     if chosen is not None and chosen["seed"] in out["members"]:
         out["selected"] = {"seed": chosen["seed"], **out["members"][chosen["seed"]]}

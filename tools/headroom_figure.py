@@ -22,10 +22,10 @@ Writes one PNG (default ``docs/figures/headroom.png``) and prints its path.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
+from experiments.headroom.report import load_reported
 from experiments.study.report import save_png
 from tools.results_table import ENV_NAMES, print_result
 
@@ -37,20 +37,6 @@ SERIES = (
     (("feature_gain", "paper"), "features: the paper's five, cross-fitted over runs", "s"),
     (("feature_gain", "model_error"), "features: model-error set, cross-fitted over runs", "D"),
 )
-
-
-def load(directory: str) -> dict:
-    """A headroom study's ``headroom.json`` (ValueError naming the directory when it has
-    none, or one without decisions)."""
-    path = os.path.join(directory, "headroom.json")
-    if not os.path.exists(path):
-        raise ValueError(f"{directory} has no headroom.json: run `python -m "
-                         "experiments.headroom --out DIR --stage report` first")
-    with open(path) as f:
-        reported = json.load(f)
-    if not reported.get("decisions"):
-        raise ValueError(f"{directory}: no decision is finished yet")
-    return reported
 
 
 def _row(rows: dict, keys) -> dict | None:
@@ -67,7 +53,7 @@ def figure(directories: list[str], out: str = DEFAULT_OUT) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    studies = [(d, load(d)) for d in directories]
+    studies = [(d, load_reported(d)) for d in directories]
     fig, axes = plt.subplots(1, len(studies), figsize=(5.5 * len(studies), 4.2),
                              squeeze=False)
     width = 0.7 / len(SERIES)

@@ -64,19 +64,6 @@ CALIBRATION_RULE = (
     "population's (500) and the paper study's META's (2000) CIs on paper-test.")
 
 
-def measured(headroom_dir: str) -> dict:
-    """The finished decisions' rows of a reported headroom study (its headroom.json),
-    keyed by decision, and its design (ValueError if there is none)."""
-    path = os.path.join(headroom_dir, "headroom.json")
-    if not os.path.exists(path):
-        raise ValueError(f"{headroom_dir} has no headroom.json: run its --stage report")
-    with open(path) as f:
-        reported = json.load(f)
-    if not reported.get("decisions"):
-        raise ValueError(f"{headroom_dir}: no decision is finished yet")
-    return reported
-
-
 def _variance_se(row: dict, exact_variance: float) -> float:
     """The SE of a measured heterogeneity variance from its bootstrap CI (on the SD
     scale, ends clipped at 0): half width over 1.96 on the side ``exact_variance`` lies."""
@@ -199,7 +186,9 @@ def calibrate(headroom_dir: str, study_dir: str, out: str, population_dir: str |
     from experiments import testbed as et
     from experiments.study import checkpoint
 
-    reported = measured(headroom_dir)
+    from experiments.headroom.report import load_reported
+
+    reported = load_reported(headroom_dir)
     config = et.study_shape(study_dir)
     base = et.calibrate(study_dir, config)
     from rlmeta import testbed as tb
@@ -235,7 +224,7 @@ def calibrate(headroom_dir: str, study_dir: str, out: str, population_dir: str |
         key = f"center_step={step:g}"
         if key in record["predictions"]:
             continue
-        moved, _ = et.fit_effects(config, base["moments"], base_params, center_step=step)
+        moved = next(p["params"] for p in steps["profile"] if p["center_step"] == step)
         result = predict(config, moved.replace(reveal_noise=reveal["point"]))
         record["predictions"][key] = {"role": name, **result}
         checkpoint.atomic_write_text(path, json.dumps(record, indent=2))
@@ -246,9 +235,11 @@ def calibrate(headroom_dir: str, study_dir: str, out: str, population_dir: str |
     return record
 
 
-def markdown(record: dict) -> str:
-    """prediction.md: the fit, its checks and the prediction beside the real results."""
+def markdown(record: dict, reported: dict) -> str:
+    """prediction.md: the fit, its checks (against the study's ``reported`` rows) and the
+    prediction beside the real results."""
     cs, rn = record["center_step"], record["reveal_noise"]
+    measured = _measured_cells(reported)
     lines = [f"# The testbed calibrated to `{record['headroom']}`", "",
              f"From `{record['study']}`'s calibration; decisions "
              f"{', '.join(record['decisions'])}. Written by `python -m "
@@ -263,22 +254,22 @@ def markdown(record: dict) -> str:
     for decision, exact in record["exact"].items():
         lines.append(f"| {decision} | {exact['heterogeneity_sd']:.1f} / "
                      + "{sd:.1f} [{ci0:.1f}, {ci1:.1f}]".format(
-                         **record["_measured"][decision]["het"])
+                         **measured[decision]["het"])
                      + f" | {exact['oracle_gain']:+.1f} / "
                      + "{m:+.1f} [{c0:+.1f}, {c1:+.1f}] / {up:+.1f}".format(
-                         **record["_measured"][decision]["oracle"])
+                         **measured[decision]["oracle"])
                      + f" | {exact['error_feature_gain']:+.1f} / "
                      + "{m:+.1f} [{c0:+.1f}, {c1:+.1f}]".format(
-                         **record["_measured"][decision]["feature"])
+                         **measured[decision]["feature"])
                      + f" | {exact['state_share']:.2f} / "
                      + "{m:.2f} [{c0:.2f}, {c1:.2f}]".format(
-                         **record["_measured"][decision]["share"]) + " |")
+                         **measured[decision]["share"]) + " |")
     lines += ["", "Mean effect of each K against the schedule's own (exact / measured [CI]):", ""]
     for decision, exact in record["exact"].items():
         cells = [f"K={k}: {e:+.1f} / {m['mean']:+.1f} [{m['ci95'][0]:+.1f}, "
                  f"{m['ci95'][1]:+.1f}]" for k, e, m in zip(
-                     record["_measured"][decision]["ks"], exact["mean_effects"],
-                     record["_measured"][decision]["effects"])]
+                     measured[decision]["ks"], exact["mean_effects"],
+                     measured[decision]["effects"])]
         lines.append(f"- decision {decision}: " + "; ".join(cells))
     lines += ["", "META minus the best schedule (points; 95% CI over meta-seeds on the "
               "testbed, over runs and members for the real rows):", "",
@@ -316,6 +307,7 @@ def _measured_cells(reported: dict) -> dict:
 def main(argv=None) -> int:
     """The command line: calibrate, predict, write calibration.json and prediction.md;
     exit status 2 on unreadable input."""
+    from experiments.headroom.report import load_reported
     from experiments.study import checkpoint
     from experiments.study.cli import run_stages
 
@@ -339,8 +331,7 @@ def main(argv=None) -> int:
         record = calibrate(args.headroom, args.study, args.out, args.population,
                            predict_meta=not args.no_predict,
                            center_steps=sorted(set(args.center_steps)))
-        record["_measured"] = _measured_cells(measured(args.headroom))
-        text = markdown(record)
+        text = markdown(record, load_reported(args.headroom))
         checkpoint.atomic_write_text(os.path.join(args.out, "prediction.md"), text)
         print(text, end="")
 

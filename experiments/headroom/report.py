@@ -71,6 +71,24 @@ def _ci(row) -> str:
     return f"{row['mean']:+.1f} [{row['ci95'][0]:+.1f}, {row['ci95'][1]:+.1f}]"
 
 
+def load_reported(directory: str) -> dict:
+    """A reported study's ``headroom.json`` (ValueError naming the directory when it has
+    none, or one without a finished decision): what the figure and the testbed's
+    calibration read."""
+    import json
+    import os
+
+    path = os.path.join(directory, "headroom.json")
+    if not os.path.exists(path):
+        raise ValueError(f"{directory} has no headroom.json: run `python -m "
+                         "experiments.headroom --out DIR --stage report` first")
+    with open(path) as f:
+        reported = json.load(f)
+    if not reported.get("decisions"):
+        raise ValueError(f"{directory}: no decision is finished yet")
+    return reported
+
+
 def report(out: str) -> str:
     """Write headroom.md and headroom.json in ``out``; the markdown."""
     from experiments.study import checkpoint
