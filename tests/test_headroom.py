@@ -336,3 +336,27 @@ def test_the_calibration_cli_and_the_figure_read_committed_pilots(tmp_path):
     assert os.path.getsize(png) > 10_000
     assert headroom_figure.main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
     assert calibrate.main(["--headroom", str(tmp_path), "--study", "x", "--out", out]) == 2
+
+
+def test_the_calibrations_verdict_is_the_rules_overlap_at_each_budget():
+    """The prediction at the point estimate predicts the real result when its CI overlaps
+    the real row's at every budget that has one (ends touching count); no verdict before
+    the point's prediction exists."""
+    from experiments.headroom import calibrate
+
+    def record(ci500, ci2000, real500=(-7.5, -0.7), real2000=(-13.9, 0.1)):
+        rows = [{"mean": sum(c) / 2, "ci95": list(c)} for c in (ci500, ci2000)]
+        return {"predictions": {"center_step=5": {"role": "point", "budgets": [500, 2000],
+                                                  "minus_best_schedule": rows}},
+                "real": {"population_500": {"ci95": list(real500)},
+                         "paper_meta_2000": {"ci95": list(real2000)}}}
+
+    assert calibrate.verdict(record((-10.9, -7.9), (-11.5, -8.0))) == {
+        "per_budget": {500: False, 2000: True}, "predicts": False}
+    assert calibrate.verdict(record((-7.5, -5.0), (0.1, 3.0)))["predicts"]
+    assert not calibrate.verdict(record((-6.0, -5.0), (0.2, 3.0)))["predicts"]
+    missing = record((-6.0, -5.0), (-2.0, 3.0))
+    del missing["real"]["paper_meta_2000"]
+    assert calibrate.verdict(missing) == {"per_budget": {500: True}, "predicts": True}
+    missing["predictions"]["center_step=5"]["role"] = "low"
+    assert calibrate.verdict(missing) is None

@@ -235,6 +235,28 @@ def calibrate(headroom_dir: str, study_dir: str, out: str, population_dir: str |
     return record
 
 
+def _overlap(a: list, b: list) -> bool:
+    return a[0] <= b[1] and b[0] <= a[1]
+
+
+def verdict(record: dict) -> dict | None:
+    """The rule's verdict: does the prediction at the point estimate overlap, at each
+    budget, the real row of that budget (500: the population's, 2000: the study's META)?
+    None until the point estimate's prediction exists; a budget without its real row
+    is left out."""
+    point = next((p for p in record["predictions"].values() if p["role"] == "point"), None)
+    if point is None:
+        return None
+    real = {500: record["real"].get("population_500"),
+            2000: record["real"].get("paper_meta_2000")}
+    per_budget = {}
+    for budget, predicted in zip(point["budgets"], point["minus_best_schedule"]):
+        if real.get(budget) is not None:
+            per_budget[budget] = _overlap(predicted["ci95"], real[budget]["ci95"])
+    return {"per_budget": per_budget,
+            "predicts": bool(per_budget) and all(per_budget.values())}
+
+
 def markdown(record: dict, reported: dict) -> str:
     """prediction.md: the fit, its checks (against the study's ``reported`` rows) and the
     prediction beside the real results."""
@@ -285,6 +307,15 @@ def markdown(record: dict, reported: dict) -> str:
                     else "-") + " | "
                  + (f"the study's META {fmt(real['paper_meta_2000'])}"
                     if "paper_meta_2000" in real else "-") + " |")
+    judged = verdict(record)
+    if judged is not None and judged["per_budget"]:
+        lines += ["", "Verdict by the rule (the point estimate's CI overlaps the real "
+                  "row's): " + "; ".join(
+                      f"{budget} meta-episodes: {'overlaps' if ok else 'does not overlap'}"
+                      for budget, ok in judged["per_budget"].items())
+                  + ". The calibrated testbed "
+                  + ("predicts" if judged["predicts"] else "does not predict")
+                  + " the real result."]
     return "\n".join(lines) + "\n"
 
 
