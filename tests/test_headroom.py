@@ -212,27 +212,38 @@ def test_the_cli_runs_a_gymnax_env_end_to_end(finished):
 
 
 def test_resume_after_sigkill_is_exact_and_a_finished_study_is_not_redone(
-        finished, run_env, tmp_path):
+        finished, run_env, tmp_path, capsys):
+    """Killed after a batch line, the study resumes where it stopped, to the finished
+    study's scores bit for bit. It forks at decision 1 alone: a fork's keys depend on its
+    run, decision and replicate, not on the other decisions, so its scores are the
+    finished study's decision 1 (and half the forks cost half the time). Finished, the
+    study computes nothing when run again; status counts its forks (both in-process)."""
+    from experiments.headroom.__main__ import main
+
     out, _ = finished
-    again = str(tmp_path / "killed")
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.headroom", *ARGS,
-                             "--out", again], cwd=REPO, env=run_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    args = [*ARGS[:ARGS.index("--decisions") + 2], *ARGS[ARGS.index("--decisions") + 3:],
+            "--out", str(tmp_path / "killed")]
+    assert args.count("--decisions") == 1 and "3" not in args
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.headroom", *args],
+                            cwd=REPO, env=run_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
     for line in proc.stdout:
         if "decision 1 batch 2/4" in line:  # a batch line: its checkpoint is written
             proc.send_signal(signal.SIGKILL)
             break
     proc.wait(timeout=600)
+    again = args[-1]
     assert sorted(map(str, _scores(again))) == ["1"]
-    resumed = _headroom([*ARGS, "--out", again], run_env, timeout=900)
+    resumed = _headroom(args, run_env, timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "decision 1 batch 1/4" not in resumed.stdout  # resumed, not redone
-    for decision, values in _scores(out).items():
-        assert values.tobytes() == _scores(again)[decision].tobytes()
-    rerun = _headroom([*ARGS, "--out", again, "--stage", "all"], run_env, timeout=600)
-    assert rerun.returncode == 0 and "batch" not in rerun.stdout
-    status = _headroom([*ARGS, "--out", again, "--stage", "status"], run_env, timeout=120)
-    assert status.returncode == 0 and "16/16 forks" in status.stdout
+    assert "decision 1 batch 4/4" in resumed.stdout
+    assert _scores(out)["1"].tobytes() == _scores(again)["1"].tobytes()
+    capsys.readouterr()
+    assert main([*args, "--stage", "all"]) == 0
+    assert "batch" not in capsys.readouterr().out
+    assert main([*args, "--stage", "status"]) == 0
+    assert "decision 1: K [0, 8, 16, 32], 16/16 forks" in capsys.readouterr().out
 
 
 def test_the_cli_refuses_bad_input_in_one_line(tmp_path, finished, capsys):
