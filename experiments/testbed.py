@@ -113,11 +113,8 @@ def _schedule_rollout_lengths(num_phases: int, cap: int) -> tuple:
 
 def _schedule_gains(config, params) -> dict:
     """Each schedule row's `rlmeta.testbed.schedule_value` (one gain table for all)."""
-    table = tb.gain_table(config, params)
-    dist = tb.quality_distribution(config, params)
-    # schedule_value's arithmetic exactly (the free fit's center_step, on a flat ridge,
-    # follows the optimiser's path: the same bits keep the committed calibration's)
-    return {row: float(sum(table[t, k] @ dist[t] for t, k in enumerate(ks))) for row, ks in zip(
+    tables = (tb.gain_table(config, params), tb.quality_distribution(config, params))
+    return {row: tb.schedule_value(config, params, ks, tables) for row, ks in zip(
         SCHEDULE_ROWS, _schedule_rollout_lengths(config.num_phases,
                                                  config.max_rollout_length))}
 

@@ -301,10 +301,15 @@ def optimum(config: TestbedConfig, params: TestbedParams,
     return Optimum(value=value, actions=actions, values=values)
 
 
-def schedule_value(config: TestbedConfig, params: TestbedParams, rollout_lengths) -> float:
-    """The expected total planning gain of a fixed K sequence ``[D]`` (a schedule)."""
+def schedule_value(config: TestbedConfig, params: TestbedParams, rollout_lengths,
+                   tables: tuple | None = None) -> float:
+    """The expected total planning gain of a fixed K sequence ``[D]`` (a schedule).
+
+    ``tables``: ``(gain_table(config, params), quality_distribution(config, params))``,
+    computed once by a caller that values many schedules of one testbed."""
     ks = np.clip(np.asarray(rollout_lengths, np.int64), 0, config.max_rollout_length)
-    gains, dist = gain_table(config, params), quality_distribution(config, params)
+    gains, dist = tables if tables is not None else (gain_table(config, params),
+                                                     quality_distribution(config, params))
     return float(sum(gains[t, k] @ dist[t] for t, k in enumerate(ks)))
 
 
