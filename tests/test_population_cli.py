@@ -1,9 +1,10 @@
 """The study's population (``--meta.population``, `experiments.study.stages`): member s is
-the metareasoner that seed + s trains alone, bit for bit at the studies' compiles (XLA's
-default optimisation; the test session's unoptimised compiles differ in the last bits,
-so these tests run the CLI at the defaults); a population's training resumes exactly and
-falls back one batch; status and the probe show each member. (A separate file from
-tests/test_population.py so that pytest-xdist runs the two side by side.)"""
+the metareasoner that seed + s trains alone, bit for bit (at the test session's
+unoptimised compiles, as every CLI test here runs; until cc4567f this file ran at XLA's
+default optimisation, the studies' compiles, where it held as well); a population's
+training resumes exactly and falls back one batch; status and the probe show each
+member. (A separate file from tests/test_population.py so that pytest-xdist runs the two
+side by side.)"""
 
 from __future__ import annotations
 
@@ -23,26 +24,20 @@ from helpers import REPO, cli, flip_byte, leaves_equal, snapshot
 
 
 # The study: the smoke preset on MountainCar (its step compiles far smaller than
-# Acrobot's RK4 sub-steps), meta-training only, as the CLI runs it: two CPU devices and
-# XLA's default optimisation (the studies' compiles).
+# Acrobot's RK4 sub-steps), meta-training only, as the CLI runs it on two CPU devices.
 ARGS = ["--env", "mountaincar", "--preset", "smoke", "--no-progress", "--stage", "train"]
 POPULATION = [*ARGS, "--seed", "3", "--meta.population", "2"]
 
 
 @pytest.fixture(scope="module")
-def optimised_env(run_env):
-    return {**run_env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-
-
-@pytest.fixture(scope="module")
-def studies(optimised_env, tmp_path_factory):
+def studies(run_env, tmp_path_factory):
     """A population of seeds 3 and 4, and seed 4 trained alone (member 1: the member
     whose streams are the study seed's plus one, so it tests the offset; member 0's
     init equals its lone one in tests/test_population.py)."""
     root = tmp_path_factory.mktemp("population")
     dirs = {"population": str(root / "population"), 4: str(root / "seed4")}
     for args, out in ((POPULATION, dirs["population"]), ([*ARGS, "--seed", "4"], dirs[4])):
-        result = cli([*args, "--out", out], optimised_env, timeout=600)
+        result = cli([*args, "--out", out], run_env, timeout=600)
         assert result.returncode == 0, result.stderr[-3000:]
     return dirs
 
@@ -64,7 +59,7 @@ def test_study_members_equal_lone_studies(studies):
         np.testing.assert_array_equal(records[name], alone["records"][name])
 
 
-def test_population_resumes_exactly_and_falls_back_one_batch(studies, optimised_env,
+def test_population_resumes_exactly_and_falls_back_one_batch(studies, run_env,
                                                              tmp_path):
     """With the latest checkpoint damaged the command falls back to the previous
     generation (the state after batch 1: one warning line), resumes from it and redoes
@@ -77,7 +72,7 @@ def test_population_resumes_exactly_and_falls_back_one_batch(studies, optimised_
     latest = os.path.join(out, stages.TRAIN_CKPT)
     assert int(checkpoint.load(checkpoint.prev_path(latest), readonly=True)["next_batch"]) == 1
     flip_byte(latest)
-    result = cli([*POPULATION, "--out", out], optimised_env, timeout=600)
+    result = cli([*POPULATION, "--out", out], run_env, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "meta-batch 2/2" in result.stdout and "meta-batch 1/2" not in result.stdout
     warnings = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
@@ -96,7 +91,7 @@ def test_status_shows_each_member(studies):
         assert f"  member seed-{seed}: mean K per 100 meta-episodes" in text
 
 
-def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp_path):
+def test_probe_scores_each_member_and_their_ensemble(studies, run_env, tmp_path):
     """The probe reads a population study as one row per member, each member scoring
     exactly as its seed's lone study; --ensemble adds the members acting as one, and
     config.json records each row's seed and member."""
@@ -105,7 +100,7 @@ def test_probe_scores_each_member_and_their_ensemble(studies, optimised_env, tmp
         [sys.executable, "-m", "tools.meta_probe", studies["population"], studies[4],
          "--ensemble", "both", studies["population"], "--baselines",
          "--runs", "2", "--batch-size", "2", "--out", out, "--no-progress"],
-        cwd=REPO, env=optimised_env, capture_output=True, text=True, timeout=900)
+        cwd=REPO, env=run_env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     with open(os.path.join(out, "probe.json")) as f:
         scores = json.load(f)["scores"]
