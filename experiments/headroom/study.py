@@ -279,23 +279,20 @@ def load_scores(out: str) -> dict:
     ``{decision: {name: [N, F]}}``), from its config.json and checkpoint."""
     import numpy as np
 
-    from experiments.study import checkpoint
-
     with open(os.path.join(out, "config.json")) as f:
         record = json.load(f)
     design = design_from_record(record["design"])
-    saved = checkpoint.load(os.path.join(out, CKPT), readonly=True) if checkpoint.exists(
-        os.path.join(out, CKPT)) else {"scores": {}, "features": {}, "seconds": {}}
+    saved = _saved(out, readonly=True)
     scores, features = {}, {}
     for j, decision in enumerate(design.decisions):
-        flat = np.asarray(dict(saved["scores"]).get(str(decision), []), np.float64)
+        flat = np.asarray(saved["scores"].get(str(decision), []), np.float64)
         if flat.size == design.lanes(j) and np.all(np.isfinite(flat)):
             k = len(design.rollout_lengths[j])
             scores[decision] = flat.reshape(k, design.runs, design.replicates).transpose(1, 0, 2)
             features[decision] = {name: np.asarray(x, np.float64) for name, x in
-                                  dict(dict(saved["features"]).get(str(decision), {})).items()}
+                                  dict(saved["features"].get(str(decision), {})).items()}
     return {"scores": scores, "features": features, "design": design, "record": record,
-            "seconds": {k: float(v) for k, v in dict(saved.get("seconds", {})).items()}}
+            "seconds": {k: float(v) for k, v in saved["seconds"].items()}}
 
 
 def design_from_record(d: dict) -> Design:
@@ -461,12 +458,15 @@ def prepare(config: HeadroomConfig, out: str) -> tuple[Design, dict]:
     return design, record
 
 
-def _saved(out: str) -> dict:
+def _saved(out: str, readonly: bool = False) -> dict:
+    """The study's checkpoint in ``out`` as ``{"scores", "features", "seconds"}`` (each
+    keyed by decision; empty before the first batch). ``readonly``: a fallback to the
+    previous generation changes nothing on disk (`checkpoint.load`)."""
     from experiments.study import checkpoint
 
     path = os.path.join(out, CKPT)
     if checkpoint.exists(path):
-        saved = checkpoint.load(path)
+        saved = checkpoint.load(path, readonly=readonly)
         return {"scores": dict(saved["scores"]), "features": dict(saved["features"]),
                 "seconds": dict(saved.get("seconds", {}))}
     return {"scores": {}, "features": {}, "seconds": {}}
@@ -492,23 +492,19 @@ def pending(design: Design, saved: dict, batch_size: int) -> str | None:
 
 def status(out: str) -> str:
     """How far the study in ``out`` is (read-only)."""
-    from experiments.study import checkpoint
-
     path = os.path.join(out, "config.json")
     if not os.path.exists(path):
         return f"{out}: no headroom study here"
     with open(path) as f:
         record = json.load(f)
     design = design_from_record(record["design"])
-    saved = {"scores": {}}
-    if checkpoint.exists(os.path.join(out, CKPT)):
-        saved = checkpoint.load(os.path.join(out, CKPT), readonly=True)
+    saved = _saved(out, readonly=True)
     lines = [f"{out}: {record['headroom']['env']} {record['headroom']['split']}, schedule "
              f"{design.schedule}, {design.runs} runs x {design.replicates} replicates"
              f"{' (common random numbers)' if design.common_random_numbers else ''}, "
              f"commit {record.get('git_commit')}"]
     for j, decision in enumerate(design.decisions):
-        done = forks_done(dict(saved["scores"]), decision)
+        done = forks_done(saved["scores"], decision)
         lines.append(f"  decision {decision}: K {list(design.rollout_lengths[j])}, "
                      f"{done}/{design.lanes(j)} forks")
     return "\n".join(lines)
