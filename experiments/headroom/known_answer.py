@@ -25,7 +25,7 @@ def testbed_forks(config, params, rollout_lengths, decision: int, choices, runs:
     import jax
     import jax.numpy as jnp
 
-    from experiments.headroom.study import _BRANCH_SALT
+    from experiments.headroom.study import _BRANCH_SALT, branch_score, fork_key
     from rlmeta import forking
     from rlmeta.meta import features
     from rlmeta.testbed import make_testbed
@@ -44,12 +44,9 @@ def testbed_forks(config, params, rollout_lengths, decision: int, choices, runs:
     choice = jnp.asarray(choices, jnp.int32)
 
     def branch(i, j, r):
-        key = jax.random.fold_in(jax.random.fold_in(branch_root, i), r)
-        key = key if common_random_numbers else jax.random.fold_in(key, 1 + j)
+        key = fork_key(branch_root, i, j, r, common_random_numbers)
         state = jax.tree.map(lambda x: x[i], base)
-        state_key, eval_key = jax.random.split(key)
-        tail = jnp.concatenate([choice[j][None], ks[decision + 1:]])
-        return forking.continue_run(testbed, forking.fork(state, state_key), tail, eval_key)[3]
+        return branch_score(testbed, state, choice[j], ks[decision + 1:], key)
 
     i, j, r = np.meshgrid(np.arange(runs), np.arange(len(choices)), np.arange(replicates),
                           indexing="ij")

@@ -510,6 +510,30 @@ def status(out: str) -> str:
     return "\n".join(lines)
 
 
+def fork_key(decision_key, run, k_index, replicate, common_random_numbers: bool):
+    """One fork's continuation key: its run and replicate folded into its decision's key,
+    and, without common random numbers, its K's index as well (so every K of a replicate
+    shares a key only with them)."""
+    import jax
+
+    key = jax.random.fold_in(jax.random.fold_in(decision_key, run), replicate)
+    return key if common_random_numbers else jax.random.fold_in(key, 1 + k_index)
+
+
+def branch_score(process, state, rollout_length, later_rollout_lengths, key):
+    """One branch's final score: ``state`` forked with one half of ``key``, one phase at
+    ``rollout_length``, then ``later_rollout_lengths``, its final evaluation keyed by the
+    other half (any process with `rlmeta.forking`'s interface: a Dyna run, the testbed)."""
+    import jax
+    import jax.numpy as jnp
+
+    from rlmeta import forking
+
+    state_key, eval_key = jax.random.split(key)
+    tail = jnp.concatenate([rollout_length[None], later_rollout_lengths])
+    return forking.continue_run(process, forking.fork(state, state_key), tail, eval_key)[3]
+
+
 def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> None:
     """Every missing batch of forks, decision by decision, checkpointed after each."""
     import jax
@@ -599,10 +623,7 @@ def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> N
             rest = ks[decision:]  # the schedule's K after this decision
 
             def branch(state, k, key):
-                state_key, eval_key = jax.random.split(key)
-                tail = jnp.concatenate([k[None], rest])
-                return forking.continue_run(dyna, forking.fork(state, state_key), tail,
-                                            eval_key)[3]
+                return branch_score(dyna, state, k, rest, key)
 
             run_branches = jax.jit(shard_runs(branch, (0, 0, 0), lane_mesh))
             per_k = design.runs * design.replicates
@@ -612,8 +633,7 @@ def compute(config: HeadroomConfig, design: Design, out: str, record: dict) -> N
             decision_key = jax.random.fold_in(branch_root, decision)
 
             def lane_key(i, k, r):
-                key = jax.random.fold_in(jax.random.fold_in(decision_key, i), r)
-                return key if design.common_random_numbers else jax.random.fold_in(key, 1 + k)
+                return fork_key(decision_key, i, k, r, design.common_random_numbers)
 
             keys = jax.vmap(lane_key)(jnp.asarray(run_index), jnp.asarray(k_index),
                                       jnp.asarray(replicate))
