@@ -2,8 +2,9 @@
 probe's `tools.meta_probe`) share: tyro parsing that reports a config's refusal as one
 line (`cli`, `Rejected`, `qualify`), the pre-scan of an option that picks the defaults
 (`prescan`), one line per error (`error_text`), the one map from an error to the exit
-status (`exit_status`, and `run_stages` around a CLI's stages), and the line and exit
-status of an interrupted command (`interrupted`)."""
+status (`exit_status`, and `run_stages` around a CLI's stages, with the persistent
+compilation cache), and the line and exit status of an interrupted command
+(`interrupted`)."""
 
 from __future__ import annotations
 
@@ -244,9 +245,13 @@ def exit_status(error: BaseException, *, bad_input: int = 2, unwritable: int = 3
 def run_stages(stages, *, bad_input: int = 2) -> int:
     """Run a CLI's stages, ``stages()``, and return its exit status: 0 when they finish,
     else `exit_status` of the error that stopped them (``bad_input`` for a ValueError,
-    input found bad only while running). The caller releases what it holds (its lock) in
-    its own ``finally``."""
+    input found bad only while running). The stages compile with the persistent
+    compilation cache (`experiments.study.compilation_cache`). The caller releases what
+    it holds (its lock) in its own ``finally``."""
+    from experiments.study import compilation_cache
+
     try:
+        compilation_cache.enable()
         stages()
     except (Exception, KeyboardInterrupt) as e:  # noqa: BLE001 (exit_status re-raises bugs)
         return exit_status(e, bad_input=bad_input)
