@@ -54,6 +54,8 @@ _GUESS_ACROBOT = {1: (2.2e-6, 4.3e-7), 64: (4.8e-7, 1.0e-7), 1024: (3.8e-7, 1.2e
 
 @dataclass
 class Config:
+    """One timed configuration: an implementation (ours or gymnax's) of one env, preset
+    and batch size, with its compiled rollout and measurements once timed."""
     impl: str  # "rlmeta" or "gymnax"
     env: str
     preset: str  # our preset, or "default" for gymnax
@@ -97,6 +99,8 @@ def build_rollout(step, reset, num_actions: int, batch_size: int, steps: int):
 
 
 def guess_steps(cfg: Config, target_s: float) -> int:
+    """A scan length that takes about ``target_s`` seconds for ``cfg`` (from the
+    per-step costs measured on this machine), so a run is long enough to time."""
     table = _GUESS_MOUNTAINCAR if cfg.env == "mountaincar" else _GUESS_ACROBOT
     nearest = min(table, key=lambda b: abs(math.log(b) - math.log(cfg.batch_size)))
     per_step = table[nearest]
@@ -106,6 +110,7 @@ def guess_steps(cfg: Config, target_s: float) -> int:
 
 
 def make_configs(batch_sizes, presets) -> list[Config]:
+    """Every (env, batch size, preset) configuration of ours beside gymnax's own env."""
     configs = []
     for name in ENVS:
         genv, gparams = gymnax.make(GYMNAX_IDS[name])
@@ -125,12 +130,14 @@ def make_configs(batch_sizes, presets) -> list[Config]:
 
 
 def compile_config(cfg: Config, steps: int, key) -> None:
+    """Compile ``cfg``'s rollout of ``steps`` steps (compile time kept apart)."""
     fn = build_rollout(cfg.step, cfg.reset, cfg.num_actions, cfg.batch_size, steps)
     cfg.compile_s, cfg.compiled = harness.compile_timed(fn, key, cfg.params)
     cfg.steps = steps
 
 
 def timed_call(cfg: Config, key) -> float:
+    """Seconds of one call of ``cfg``'s compiled rollout (its checksum kept)."""
     dt, (checksum, _) = harness.timed(cfg.compiled, key, cfg.params)
     cfg.checksum = float(checksum)
     return dt
@@ -162,6 +169,7 @@ def run_group(group: list[Config], args, key) -> None:
 
 
 def main(argv=None) -> dict:
+    """Time every configuration and write the JSON report; returns the report."""
     ap = harness.parser(__doc__, "env_throughput", repeats=5)
     ap.add_argument("--steps", type=int, default=None,
                     help="scan length T for every config (default: auto, ~--target-s per run)")

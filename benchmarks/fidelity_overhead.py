@@ -67,6 +67,7 @@ def variants(base: DynaConfig, names=None) -> dict[str, DynaConfig]:
 
 
 def base_config(env_name: str, quick: bool) -> DynaConfig:
+    """The paper config of ``env_name`` (literal), or a tiny one with ``quick``."""
     if not quick:
         return DynaConfig.paper(env_name, literal=True)
     return DynaConfig(total_steps=1000, phase_steps=500, epsilon_decay_begin=500,
@@ -116,6 +117,8 @@ def measure(env_name: str, batch_size: int, repeats: int, quick: bool,
 
 
 def main(argv=None) -> dict:
+    """Time the base config against each fidelity variant and write the JSON report;
+    returns the report."""
     ap = harness.parser(__doc__, "fidelity_overhead", repeats=3)
     ap.add_argument("--envs", nargs="+", default=["acrobot", "mountaincar"],
                     choices=["acrobot", "mountaincar"])

@@ -89,6 +89,7 @@ def require_positive(ap: argparse.ArgumentParser, args, *names: str) -> None:
 
 
 def now() -> float:
+    """A monotonic clock in seconds (`time.perf_counter`)."""
     return time.perf_counter()
 
 
@@ -152,12 +153,14 @@ def maxrss_mb() -> float:
 
 
 def copy_tree(tree):
+    """A copy of every array of ``tree``, so a donated or timed call leaves the original intact."""
     import jax
 
     return jax.tree.map(lambda x: x.copy(), tree)
 
 
 def tree_bytes(tree) -> int:
+    """The bytes of every array of ``tree``."""
     import jax
 
     return int(sum(x.nbytes for x in jax.tree.leaves(tree)))

@@ -88,6 +88,7 @@ MEASURES = (
 
 
 def device_memory() -> dict | None:
+    """The device's memory counters (in use, peak, limit), or None where the backend has none."""
     try:
         stats = jax.devices()[0].memory_stats()
     except Exception:  # pragma: no cover - backend without memory stats
@@ -99,6 +100,7 @@ def device_memory() -> dict | None:
 
 
 def memory_analysis(compiled) -> dict | None:
+    """XLA's memory analysis of a compiled program (argument, output, temp sizes), or None."""
     try:
         m = compiled.memory_analysis()
     except Exception:  # pragma: no cover
@@ -128,6 +130,7 @@ def xla_flops(compiled) -> float | None:
 
 
 def make_config(env_name: str, quick: bool) -> DynaConfig:
+    """The paper config of ``env_name``, or a tiny one with the same code paths with ``quick``."""
     if not quick:
         return DynaConfig.paper(env_name)
     # Tiny smoke configuration: same code paths, a fraction of the work.
@@ -189,6 +192,8 @@ def flop_costs(env, config: DynaConfig) -> dict:
 
 
 def estimate_flops(flops: dict, dqn_updates: float, model_updates: float) -> float | None:
+    """Floating-point operations of ``dqn_updates`` DQN updates and ``model_updates``
+    model updates from XLA's per-update counts, or None without them."""
     if flops.get("dqn_update") is None or flops.get("model_update") is None:
         return None
     return dqn_updates * flops["dqn_update"] + model_updates * flops["model_update"]
@@ -244,6 +249,8 @@ class Setup:
 
 
 def summarize(setup: Setup, k: int, times, stats, flops: dict) -> dict:
+    """One (setup, K) row of the report: rates per second of env steps, DQN and model
+    updates, episodes, compile time and memory."""
     cfg, b = setup.config, setup.batch
     total = float(sum(times))
     devices = setup.mesh.size
@@ -472,6 +479,7 @@ def profile(env_name: str, preset: str, batch: int, phase_steps: int, fill_phase
 
 
 def parse_args(argv=None):
+    """The benchmark's command line (``argv``, or ``sys.argv[1:]`` if None)."""
     ap = harness.parser(__doc__, "inner_loop")
     ap.add_argument("--envs", nargs="+", default=list(ENVS), choices=list(ENVS))
     ap.add_argument("--preset", default="paper-train", help="env preset (rlmeta.envs.make)")
@@ -539,6 +547,7 @@ def parse_args(argv=None):
 
 
 def main(argv=None) -> dict:
+    """Time every (env, batch size, K) and write the JSON report; returns the report."""
     args = parse_args(argv)
     device = jax.devices()[0]
     print(harness.describe() + ("; QUICK smoke configuration" if args.quick else ""),
@@ -638,6 +647,7 @@ def _epochs(r) -> str:
 
 
 def print_tables(results, breakdowns, sweep, device) -> None:
+    """Print the report's tables (whole phases, breakdowns, the batch sweep)."""
     if results:
         print(f"\nWhole phases ({device.platform}, {device.device_kind}, jax {jax.__version__})")
         head = (f"{'env':12s} {'B':>4s} {'K':>3s} {'D at start':>10s} {'s/phase':>8s} "

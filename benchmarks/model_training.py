@@ -147,6 +147,7 @@ def time_variants(models: dict, inputs_of: dict, repeats: int, max_epochs: int,
 
 
 def main(argv=None) -> dict:
+    """Time both batching rules and write the JSON report; returns the report."""
     ap = harness.parser(__doc__, "model_training", repeats=3)
     ap.add_argument("--synthetic", action="store_true",
                     help="synthetic buffers instead of a real run state")

@@ -28,6 +28,8 @@ DEFAULT_BENCH = Path(__file__).resolve().parents[2] / "shared" / "peers" / "pure
 
 
 def main(argv=None) -> dict:
+    """Run the peer's benchmark in ``--processes`` processes and write the JSON report;
+    returns the report."""
     ap = harness.parser(__doc__, "peer_dqn")
     ap.add_argument("--python", required=True, help="interpreter of the peer's environment")
     ap.add_argument("--bench", type=Path, default=DEFAULT_BENCH, help="the peer's bench.py")

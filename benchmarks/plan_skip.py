@@ -71,6 +71,7 @@ def all_zero_shares(out: str, devices: int) -> dict:
 
 
 def main(argv=None) -> dict:
+    """Time planning with K all 0 against mixed K and write the JSON report; returns the report."""
     ap = harness.parser(__doc__, "plan_skip", repeats=3)
     ap.add_argument("--env", choices=["acrobot", "mountaincar"], default="acrobot")
     ap.add_argument("--batch-size", type=int, default=8, help="vmapped runs (even)")

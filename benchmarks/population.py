@@ -40,6 +40,8 @@ from rlmeta.parallel import batch_mesh  # noqa: E402
 
 
 def main(argv=None) -> dict:
+    """Time one meta-batch alone and as a population and write the JSON report;
+    returns the report."""
     ap = harness.parser(__doc__, "population", repeats=2)
     ap.add_argument("--env", default="acrobot", choices=["mountaincar", "acrobot"])
     ap.add_argument("--batch", type=int, default=10, help="B, inner runs per member")

@@ -104,6 +104,8 @@ def _thousands(x: int) -> str:
 
 
 def rows_whole_run(r: dict) -> list[tuple[str, str]]:
+    """README rows from a whole_run report: the whole run's seconds and rate, then its
+    phase 2's and its last phase's rates."""
     args, calls = r["args"], r["calls"]
     if len(calls) < 2:
         raise ReportError(f"whole_run report has {len(calls)} decision(s); its rows need 2+")
@@ -131,6 +133,7 @@ def rows_whole_run(r: dict) -> list[tuple[str, str]]:
 
 
 def rows_inner_loop(r: dict) -> list[tuple[str, str]]:
+    """README rows from an inner_loop report: env steps per second per env."""
     rows = []
     for env in r["args"]["envs"] if "envs" in r["args"] else ENVS:
         recs = [x for x in r["results"] if x["env"] == env]
@@ -153,6 +156,7 @@ def rows_inner_loop(r: dict) -> list[tuple[str, str]]:
 
 
 def rows_peer_dqn(r: dict) -> list[tuple[str, str]]:
+    """README rows from a peer_dqn report: the peer's steps per second on this machine."""
     seeds, procs = r["args"]["seeds"], r["args"]["processes"]
     if procs == r["environment"].get("cpu_count"):
         how = f"one {seeds}-seed process per core"
@@ -164,6 +168,7 @@ def rows_peer_dqn(r: dict) -> list[tuple[str, str]]:
 
 
 def rows_step_cost(r: dict) -> list[tuple[str, str]]:
+    """README rows from a step_cost report: microseconds per gradient step per lane."""
     recs = [x for x in r["results"] if 8 <= x["lanes"] <= 32] or r["results"]
     if not recs:
         raise ReportError("step_cost report has no results")
@@ -180,6 +185,7 @@ def rows_step_cost(r: dict) -> list[tuple[str, str]]:
 
 
 def rows_env_throughput(r: dict) -> list[tuple[str, str]]:
+    """README rows from an env_throughput report: our envs' rate against gymnax's."""
     sizes = r["args"]["batch_sizes"]
     ratio = {(x["env"], x["batch_size"]): x["ours_over_gymnax"] for x in r["ratios"]}
     parts = []
@@ -363,6 +369,8 @@ def run_all(out: Path, quick: bool, peer: Path | None) -> tuple[dict, int]:
 
 
 def main(argv=None) -> str:
+    """Run every benchmark (or, with ``--from``, read their reports) and print the
+    README's table; returns it (exit 1 after the table if a benchmark failed)."""
     ap = harness.parser(__doc__, "readme_table")
     out = ap._option_string_actions["--out"]
     out.default, out.help = None, ("directory of the reports (None: a scratch directory "

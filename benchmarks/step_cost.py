@@ -97,6 +97,8 @@ def measure(lanes: int, steps: int, repeats: int, profile_top: int | None = None
 
 
 def main(argv=None) -> dict:
+    """Time both gradient steps against the number of lanes and write the JSON report;
+    returns the report."""
     ap = harness.parser(__doc__, "step_cost", repeats=5)
     ap.add_argument("--lanes", type=int, nargs="+", default=None,
                     help="vmapped runs B (default: 1 2 4 8 16 32; --profile: 16)")

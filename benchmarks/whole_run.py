@@ -56,6 +56,7 @@ def decision_program(dyna, mesh):
 
 
 def main(argv=None) -> dict:
+    """Time a whole run decision by decision and write the JSON report; returns the report."""
     ap = harness.parser(__doc__, "whole_run")
     ap.add_argument("--env", default="mountaincar", choices=["mountaincar", "acrobot"])
     ap.add_argument("--batch", type=int, default=64)

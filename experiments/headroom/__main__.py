@@ -35,6 +35,8 @@ def parse(argv) -> HeadroomConfig:
 
 
 def main(argv=None) -> int:
+    """Run the stages ``--stage`` names on ``argv`` (``sys.argv[1:]`` if None); returns
+    the exit status of the module docstring."""
     from experiments.headroom import report, study
     from experiments.study.lock import StudyLock
 

@@ -205,6 +205,8 @@ class Design:
 
 
 def resolve_schedule(config: HeadroomConfig) -> str:
+    """The base runs' schedule: ``--schedule``, else the env's best schedule of Table 1
+    (`BEST_SCHEDULE`); an env without one (any gymnax env) must name it."""
     from rlmeta.envs import is_gymnax
 
     if config.schedule is not None:
@@ -254,6 +256,7 @@ def resolve_design(config: HeadroomConfig, runs: int | None = None,
 
 
 def default_out(config: HeadroomConfig) -> str:
+    """``runs/headroom-<env>`` (``-test`` appended on the test split), the default ``--out``."""
     name = config.env.replace(":", "-")
     return os.path.join("runs", f"headroom-{name}" + ("-test" if config.split == "test" else ""))
 
@@ -296,6 +299,8 @@ def load_scores(out: str) -> dict:
 
 
 def design_from_record(d: dict) -> Design:
+    """The `Design` a study's config.json records under ``design`` (its inverse is
+    ``dataclasses.asdict``), so a resumed study forks exactly what it started with."""
     return Design(schedule=d["schedule"],
                   schedule_rollout_lengths=tuple(d["schedule_rollout_lengths"]),
                   decisions=tuple(d["decisions"]),
