@@ -201,6 +201,7 @@ class Design:
         return self.rollout_lengths[j].index(self.schedule_rollout_lengths[self.decisions[j] - 1])
 
     def lanes(self, j: int) -> int:
+        """Branches forked at decision j: its K set x runs x replicates."""
         return len(self.rollout_lengths[j]) * self.runs * self.replicates
 
 
