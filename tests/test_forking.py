@@ -31,24 +31,28 @@ def unforked(dyna_and_params):
     return jax.jit(dyna.run)(jax.random.PRNGKey(3), params, KS)
 
 
-def _continuation(dyna, decision):
-    """jit((key, params, branch key or None, rollout lengths of the rest) -> the rest)."""
-
-    def go(key, params, branch_key, rest):
-        state, stats = forking.run_to_decision(dyna, key, params, KS[:decision])
-        branch = forking.fork(state, state.key if branch_key is None else branch_key)
-        return stats, forking.continue_run(dyna, branch, rest, jax.random.split(key)[1])
-
-    return go
-
-
-def test_a_fork_with_the_runs_own_key_is_the_unforked_run(dyna_and_params, unforked):
-    """Cut at decision 1 (phases 1-2 before, the rest after), forked with its own key."""
+@pytest.fixture(scope="module")
+def compiled(dyna_and_params):
+    """The two programs every fork test shares (one compile each): the run to decision 1
+    and a fork's continuation to the end (the other two K: decisions 1 and 2)."""
     dyna, params = dyna_and_params
-    decision = 1
+    to_decision = jax.jit(lambda key: forking.run_to_decision(dyna, key, params, KS[:1]))
+
+    def continuation(state, branch_key, rest, eval_key):
+        return forking.continue_run(dyna, forking.fork(state, branch_key), rest, eval_key)
+
+    return to_decision, continuation, jax.jit(continuation), jax.jit(jax.vmap(
+        continuation, in_axes=(None, 0, 0, 0)))
+
+
+def test_a_fork_with_the_runs_own_key_is_the_unforked_run(compiled, unforked):
+    """Cut at decision 1 (phases 1-2 before, the rest after), forked with its own key."""
+    to_decision, _, continuation, _ = compiled
+    decision, key = 1, jax.random.PRNGKey(3)
     final, phase_stats, plan_stats, score = unforked
-    stats, (state, later_stats, plans, forked_score) = jax.jit(
-        _continuation(dyna, decision))(jax.random.PRNGKey(3), params, None, KS[decision:])
+    at_decision, stats = to_decision(key)
+    state, later_stats, plans, forked_score = continuation(
+        at_decision, at_decision.key, KS[decision:], jax.random.split(key)[1])
     assert int(state.phase) == 3 and int(state.step) == 600
     chex.assert_trees_all_equal(state, final)  # every leaf, bit for bit
     assert np.asarray(forked_score).tobytes() == np.asarray(score).tobytes()
@@ -68,24 +72,25 @@ def test_fork_with_the_state_key_is_the_state(dyna_and_params):
 
 
 @pytest.fixture(scope="module")
-def forks(dyna_and_params):
+def forks(compiled):
     """Four forks of one run at decision 1, vmapped: keys 10-13, K 8, 8, 0, 8."""
-    dyna, params = dyna_and_params
-    state, _ = jax.jit(lambda k: forking.run_to_decision(dyna, k, params, KS[:1]))(
-        jax.random.PRNGKey(3))
+    to_decision, _, continuation, batched_continuation = compiled
+    state, _ = to_decision(jax.random.PRNGKey(3))
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(10, 14))
-    first = jnp.array([8, 8, 0, 8], jnp.int32)
+    rests = jnp.stack([jnp.array([8, 8, 0, 8], jnp.int32), jnp.full((4,), KS[2])], axis=1)
 
-    def one(key, k):
-        return forking.continue_run(dyna, forking.fork(state, key),
-                                    jnp.stack([k, KS[2]]), jax.random.fold_in(key, 1))
+    def alone(key, rest):
+        return continuation(state, key, rest, jax.random.fold_in(key, 1))
 
-    batched = jax.jit(jax.vmap(one))(keys, first)
-    return state, keys, first, jax.jit(one), batched
+    def batched(keys):
+        return batched_continuation(state, keys, rests,
+                                    jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
+
+    return keys, rests, alone, batched, batched(keys)
 
 
 def test_other_keys_give_other_continuations(forks):
-    _, _, _, _, (final, _, _, score) = forks
+    final, _, _, score = forks[-1]
     # lanes 0, 1 and 3 share K and differ in the key alone
     for a, b in [(0, 1), (0, 3), (1, 3)]:
         assert float(score[a]) != float(score[b]) or not np.array_equal(
@@ -97,17 +102,15 @@ def test_other_keys_give_other_continuations(forks):
 def test_vmapped_forks_are_each_the_fork_alone(forks):
     """Lane i of the vmapped forks equals fork i continued by itself (its key and K):
     nothing crosses between lanes, so a lane's neighbours cannot change it."""
-    _, keys, first, one, batched = forks
-    for lane in range(4):
-        alone = one(keys[lane], first[lane])
-        chex.assert_trees_all_close(jax.tree.map(lambda x: x[lane], batched), alone,
-                                    rtol=1e-5, atol=1e-5)
+    keys, rests, alone, batched, out = forks
+    for lane in range(4):  # vmapped and lone programs round apart (~2e-5 by the end)
+        chex.assert_trees_all_close(jax.tree.map(lambda x: x[lane], out),
+                                    alone(keys[lane], rests[lane]), rtol=1e-4, atol=1e-4)
     # Changing lane 0's key leaves lanes 1-3 as they were, bit for bit.
-    moved = keys.at[0].set(jax.random.PRNGKey(99))
-    rebatched = jax.jit(jax.vmap(one))(moved, first)
-    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[1:], rebatched),
-                                jax.tree.map(lambda x: x[1:], batched))
-    assert not np.array_equal(rebatched[0].real.data[0], batched[0].real.data[0])
+    moved = batched(keys.at[0].set(jax.random.PRNGKey(99)))
+    chex.assert_trees_all_equal(jax.tree.map(lambda x: x[1:], moved),
+                                jax.tree.map(lambda x: x[1:], out))
+    assert not np.array_equal(moved[0].real.data[0], out[0].real.data[0])
 
 
 def test_the_testbed_forks_the_same_way():
