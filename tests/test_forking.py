@@ -32,27 +32,27 @@ def unforked(dyna_and_params):
 
 
 @pytest.fixture(scope="module")
-def compiled(dyna_and_params):
-    """The two programs every fork test shares (one compile each): the run to decision 1
-    and a fork's continuation to the end (the other two K: decisions 1 and 2)."""
+def at_decision(dyna_and_params):
+    """The run of key 3 at decision 1 (its state and stats) and its fork's continuation
+    to the end (the other two K: decisions 1 and 2), compiled once alone and once
+    vmapped over (branch key, K, evaluation key): every fork test shares them."""
     dyna, params = dyna_and_params
-    to_decision = jax.jit(lambda key: forking.run_to_decision(dyna, key, params, KS[:1]))
+    state, stats = jax.jit(lambda key: forking.run_to_decision(dyna, key, params, KS[:1]))(
+        jax.random.PRNGKey(3))
 
-    def continuation(state, branch_key, rest, eval_key):
+    def continuation(branch_key, rest, eval_key):
         return forking.continue_run(dyna, forking.fork(state, branch_key), rest, eval_key)
 
-    return to_decision, continuation, jax.jit(continuation), jax.jit(jax.vmap(
-        continuation, in_axes=(None, 0, 0, 0)))
+    return state, stats, jax.jit(continuation), jax.jit(jax.vmap(continuation))
 
 
-def test_a_fork_with_the_runs_own_key_is_the_unforked_run(compiled, unforked):
+def test_a_fork_with_the_runs_own_key_is_the_unforked_run(at_decision, unforked):
     """Cut at decision 1 (phases 1-2 before, the rest after), forked with its own key."""
-    to_decision, _, continuation, _ = compiled
-    decision, key = 1, jax.random.PRNGKey(3)
+    at, stats, continuation, _ = at_decision
+    decision = 1
     final, phase_stats, plan_stats, score = unforked
-    at_decision, stats = to_decision(key)
     state, later_stats, plans, forked_score = continuation(
-        at_decision, at_decision.key, KS[decision:], jax.random.split(key)[1])
+        at.key, KS[decision:], jax.random.split(jax.random.PRNGKey(3))[1])
     assert int(state.phase) == 3 and int(state.step) == 600
     chex.assert_trees_all_equal(state, final)  # every leaf, bit for bit
     assert np.asarray(forked_score).tobytes() == np.asarray(score).tobytes()
@@ -72,18 +72,17 @@ def test_fork_with_the_state_key_is_the_state(dyna_and_params):
 
 
 @pytest.fixture(scope="module")
-def forks(compiled):
-    """Four forks of one run at decision 1, vmapped: keys 10-13, K 8, 8, 0, 8."""
-    to_decision, _, continuation, batched_continuation = compiled
-    state, _ = to_decision(jax.random.PRNGKey(3))
+def forks(at_decision):
+    """Four forks of the run at decision 1, vmapped: keys 10-13, K 8, 8, 0, 8."""
+    _, _, continuation, batched_continuation = at_decision
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(10, 14))
     rests = jnp.stack([jnp.array([8, 8, 0, 8], jnp.int32), jnp.full((4,), KS[2])], axis=1)
 
     def alone(key, rest):
-        return continuation(state, key, rest, jax.random.fold_in(key, 1))
+        return continuation(key, rest, jax.random.fold_in(key, 1))
 
     def batched(keys):
-        return batched_continuation(state, keys, rests,
+        return batched_continuation(keys, rests,
                                     jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))
 
     return keys, rests, alone, batched, batched(keys)
@@ -103,9 +102,9 @@ def test_vmapped_forks_are_each_the_fork_alone(forks):
     """Lane i of the vmapped forks equals fork i continued by itself (its key and K):
     nothing crosses between lanes, so a lane's neighbours cannot change it."""
     keys, rests, alone, batched, out = forks
-    for lane in range(4):  # vmapped and lone programs round apart (~2e-5 by the end)
+    for lane in range(4):
         chex.assert_trees_all_close(jax.tree.map(lambda x: x[lane], out),
-                                    alone(keys[lane], rests[lane]), rtol=1e-4, atol=1e-4)
+                                    alone(keys[lane], rests[lane]), rtol=1e-5, atol=1e-5)
     # Changing lane 0's key leaves lanes 1-3 as they were, bit for bit.
     moved = batched(keys.at[0].set(jax.random.PRNGKey(99)))
     chex.assert_trees_all_equal(jax.tree.map(lambda x: x[1:], moved),
