@@ -17,6 +17,7 @@ from rlmeta.testbed import TestbedConfig, TestbedParams, make_testbed
 from helpers import tiny_config
 
 KS = jnp.array([4, 0, 8], jnp.int32)  # one K per decision of the tiny config's 3 phases
+RUN_KEY = 3  # the run every fork test cuts: the unforked run and the run to decision 1
 
 
 @pytest.fixture(scope="module")
@@ -28,17 +29,17 @@ def dyna_and_params():
 @pytest.fixture(scope="module")
 def unforked(dyna_and_params):
     dyna, params = dyna_and_params
-    return jax.jit(dyna.run)(jax.random.PRNGKey(3), params, KS)
+    return jax.jit(dyna.run)(jax.random.PRNGKey(RUN_KEY), params, KS)
 
 
 @pytest.fixture(scope="module")
 def at_decision(dyna_and_params):
-    """The run of key 3 at decision 1 (its state and stats) and its fork's continuation
+    """The run of `RUN_KEY` at decision 1 (its state and stats) and its fork's continuation
     to the end (the other two K: decisions 1 and 2), compiled once alone and once
     vmapped over (branch key, K, evaluation key): every fork test shares them."""
     dyna, params = dyna_and_params
     state, stats = jax.jit(lambda key: forking.run_to_decision(dyna, key, params, KS[:1]))(
-        jax.random.PRNGKey(3))
+        jax.random.PRNGKey(RUN_KEY))
 
     def continuation(branch_key, rest, eval_key):
         return forking.continue_run(dyna, forking.fork(state, branch_key), rest, eval_key)
@@ -52,7 +53,7 @@ def test_a_fork_with_the_runs_own_key_is_the_unforked_run(at_decision, unforked)
     decision = 1
     final, phase_stats, plan_stats, score = unforked
     state, later_stats, plans, forked_score = continuation(
-        at.key, KS[decision:], jax.random.split(jax.random.PRNGKey(3))[1])
+        at.key, KS[decision:], jax.random.split(jax.random.PRNGKey(RUN_KEY))[1])
     assert int(state.phase) == 3 and int(state.step) == 600
     chex.assert_trees_all_equal(state, final)  # every leaf, bit for bit
     assert np.asarray(forked_score).tobytes() == np.asarray(score).tobytes()
